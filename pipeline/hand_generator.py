@@ -422,7 +422,7 @@ def _f(x: float) -> str:
     x = float(x)
     if abs(x) < 1e-15:
         return "0"
-    return f"{x:.10g}"
+    return repr(x)  # shortest round-trip representation, deterministic
 
 
 def _v(xs) -> str:

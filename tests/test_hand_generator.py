@@ -12,6 +12,7 @@ import pytest
 import trimesh
 import yourdfpy
 from lxml import etree
+from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
 from pipeline.hand_generator import (
@@ -261,12 +262,16 @@ def test_thumb_opposes(written, name):
     # some reachable configuration brings thumb tip and index tip into contact
     rng = np.random.default_rng(7)
     joints = [j for j in urdf.actuated_joint_names if j.startswith(("thumb", "finger0"))]
-    best = np.inf
-    for _ in range(1500):
-        cfg = {j: rng.uniform(urdf.joint_map[j].limit.lower, urdf.joint_map[j].limit.upper) for j in joints}
-        d = np.linalg.norm(tip_pos(urdf, "thumb_tip", cfg) - tip_pos(urdf, "finger0_tip", cfg))
-        best = min(best, d)
-    assert best < thumb.radius + spec.fingers[0].radius
+    bounds = [(urdf.joint_map[j].limit.lower, urdf.joint_map[j].limit.upper) for j in joints]
+
+    def tip_distance(q: np.ndarray) -> float:
+        thumb_tip = tip_pos(urdf, "thumb_tip", dict(zip(joints, q)))
+        return float(np.linalg.norm(thumb_tip - urdf.get_transform("finger0_tip")[:3, 3]))
+
+    starts = [np.array([rng.uniform(lo, hi) for lo, hi in bounds]) for _ in range(60)]
+    x0 = min(starts, key=tip_distance)
+    res = minimize(tip_distance, x0, bounds=bounds, method="L-BFGS-B", options={"maxiter": 60})
+    assert res.fun < thumb.radius + spec.fingers[0].radius
 
 
 def test_five_finger_distal_coupling_and_sizes(written):
@@ -291,8 +296,8 @@ def test_phalanx_mesh_placement(written):
     for k, length in enumerate(f.lengths, start=1):
         m = trimesh.load(folder / "meshes" / f"finger0_link{k}.stl", force="mesh")
         lo, hi = m.bounds
-        assert lo == pytest.approx([-f.radius, -f.radius, -f.radius], abs=1e-9)
-        assert hi == pytest.approx([f.radius, f.radius, length + f.radius], abs=1e-9)
+        assert lo == pytest.approx([-f.radius, -f.radius, -f.radius], abs=1e-6)
+        assert hi == pytest.approx([f.radius, f.radius, length + f.radius], abs=1e-6)  # STL stores float32
 
 
 def test_parallel_jaw(written):
@@ -327,7 +332,7 @@ def test_parallel_jaw(written):
         m = trimesh.load(folder / "meshes" / f"finger{i}_tip.stl", force="mesh")
         m.apply_transform(urdf.get_transform(f"finger{i}_tip"))
         pads.append(m.bounds)
-    assert pads[1][0][0] - pads[0][1][0] == pytest.approx(0.0, abs=1e-9)
+    assert pads[1][0][0] - pads[0][1][0] == pytest.approx(0.0, abs=1e-6)
     urdf.update_cfg([0.0])
     assert urdf.get_transform("finger1_tip")[0, 3] - urdf.get_transform("finger0_tip")[0, 3] == pytest.approx(
         2 * spec.jaw_stroke + 2 * 0.003

@@ -1,0 +1,171 @@
+"""``somo-data hands …``: list, check, build (the ``hands`` DVC stage) and generate hands."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import typer
+from tqdm import tqdm
+
+from pipeline.errors import HandFolderError, SomoError
+from pipeline.hand_folder import discover
+from pipeline.hand_model import load_hand
+from pipeline.hand_record import HandRecord, compute_hand_record
+from pipeline.hands_store import write_hands
+from pipeline.params import param, resolve_path
+from stages.common import context, echo, reports_errors, user_path, warn
+
+app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
+                                             "generate procedural hands.")
+
+DirOpt = Annotated[Optional[Path], typer.Option("--dir", help="hands folder [params: hands.dir]")]
+
+
+@app.command("list")
+@reports_errors
+def list_hands(hands_dir: DirOpt = None) -> None:
+    """List the hand folders in the hands folder, with DOF / stored joints and token links."""
+    root, params = context()
+    d = resolve_path(hands_dir, params, "hands.dir", root)
+    folders = discover(d)
+    if not folders:
+        echo(f"no hands in {d}")
+        return
+    echo(f"{'hand':24s} {'dof/joints':>10s} {'links':>5s}  urdf")
+    for f in folders:
+        try:
+            h = load_hand(f)
+        except SomoError as e:
+            echo(f"{f.name:24s} {'-':>10s} {'-':>5s}  error: {e.message()}")
+            continue
+        rel = h.source.urdf_path.relative_to(f)
+        echo(f"{h.name:24s} {f'{h.n_dof}/{h.n_joints}':>10s} {len(h.token_links):5d}  {rel}")
+
+
+def _report(rec: HandRecord) -> list[str]:
+    h = rec.hand
+    lines = [f"hand {h.name}: {h.source.urdf_path}",
+             f"  DOF {h.n_dof} independent / {h.n_joints} stored joints, {len(h.mimic)} mimic",
+             f"  root link {h.root_link}"
+             + (f" (6 virtual root joints removed: {', '.join(h.virtual_root.joint_names)})"
+                if h.virtual_root else ""),
+             "  joints (canonical order):"]
+    for i, n in enumerate(h.joint_names):
+        lo, hi = h.lower[i], h.upper[i]
+        unit = "m" if h.joint_types[i] == "prismatic" else "rad"
+        lim = "continuous" if not np.isfinite(lo) else f"[{lo:+.4f}, {hi:+.4f}] {unit}"
+        extra = ""
+        if n in h.mimic:
+            l, k, o = h.mimic[n]
+            extra = f"  mimic = {k:g}·{l}" + (f" {o:+g}" if o else "")
+        s = int(rec.closing_sign[i])
+        extra += "  closes " + {1: "+", -1: "−", 0: "?"}[s]
+        lines.append(f"    {i:2d} {n:32s} {h.joint_types[i]:10s} {lim}{extra}")
+    lines.append(f"  token links ({len(h.token_links)}), {rec.n_points} points each:")
+    for i, n in enumerate(h.token_links):
+        lines.append(f"    {i:2d} {n:32s} radius {rec.link_radius[i] * 100:6.2f} cm  parent "
+                     f"{h.link_parents[i] or '-'}")
+    kin_only = [l.name for l in h.robot.links if l.name not in set(h.token_links)]
+    if kin_only:
+        lines.append(f"  kinematic-only links ({len(kin_only)}): {', '.join(kin_only)}")
+    lines.append(f"  warnings ({len(rec.warnings)}):" if rec.warnings else "  warnings: none")
+    lines += [f"    - {w}" for w in rec.warnings]
+    return lines
+
+
+@app.command("check")
+@reports_errors
+def check(path: Annotated[Path, typer.Argument(help="hand folder or .urdf file")],
+          n_points: Annotated[Optional[int], typer.Option(help="points per link "
+                                                          "[params: hands.n_points]")] = None,
+          seed: Annotated[Optional[int], typer.Option(help="sampling seed [params: seed]")] = None
+          ) -> None:
+    """Load one hand (meshes included) and print DOF, mimic, limits, token links and warnings."""
+    root, params = context()
+    rec = compute_hand_record(
+        load_hand(user_path(path, root)),
+        n_points=n_points if n_points is not None else param(params, "hands.n_points", int,
+                                                              root=root),
+        seed=seed if seed is not None else param(params, "seed", int, root=root))
+    for line in _report(rec):
+        echo(line)
+
+
+def build_records(folders: list[Path], *, n_points: int, seed: int) -> list[HandRecord]:
+    records = []
+    for f in tqdm(folders, desc="hands", unit="hand", leave=False):
+        records.append(compute_hand_record(load_hand(f), n_points=n_points, seed=seed))
+    return records
+
+
+@app.command("build")
+@reports_errors
+def build(hands_dir: DirOpt = None,
+          out: Annotated[Optional[Path], typer.Option(help="hands store [params: hands.store]")]
+          = None,
+          manifest: Annotated[Optional[Path], typer.Option(
+              help="manifest Parquet [params: hands.manifest]")] = None,
+          n_points: Annotated[Optional[int], typer.Option(
+              help="points per token link [params: hands.n_points]")] = None,
+          seed: Annotated[Optional[int], typer.Option(help="sampling seed [params: seed]")] = None,
+          ) -> None:
+    """The ``hands`` stage: every hand folder → one Zarr store + a Parquet manifest."""
+    root, params = context()
+    d = resolve_path(hands_dir, params, "hands.dir", root)
+    store = resolve_path(out, params, "hands.store", root)
+    man = resolve_path(manifest, params, "hands.manifest", root)
+    k = n_points if n_points is not None else param(params, "hands.n_points", int, root=root)
+    s = seed if seed is not None else param(params, "seed", int, root=root)
+    if k < 1:
+        raise HandFolderError(f"n_points must be >= 1, got {k}", fix="pass a positive count")
+    folders = discover(d)
+    if not folders:
+        raise HandFolderError("no hand folder (a sub-folder with a .urdf) here", path=d,
+                              fix="drop a hand folder into it or run `somo-data hands generate`")
+    records = build_records(folders, n_points=k, seed=s)
+    write_hands(records, store, man, project_root=root)
+    for r in records:
+        for w in r.warnings:
+            warn(f"{r.hand.name}: {w}")
+    echo(f"hands: {len(records)} hands → {store.relative_to(root) if store.is_relative_to(root) else store}")
+    for r in records:
+        echo(f"  {r.hand.name:24s} dof {r.hand.n_dof:3d} / joints {r.hand.n_joints:3d}  "
+             f"links {len(r.hand.token_links):3d}  warnings {len(r.warnings)}")
+
+
+@app.command("generate")
+@reports_errors
+def generate(preset: Annotated[str, typer.Argument(
+                 help="parallel_jaw | three_finger | four_finger | five_finger")],
+             out: Annotated[Path, typer.Option(help="output hand folder (created)")],
+             name: Annotated[Optional[str], typer.Option(help="hand/robot name "
+                                                         "(default: the folder name)")] = None,
+             remove_finger: Annotated[Optional[list[int]], typer.Option(
+                 help="remove finger with this index (repeatable)")] = None,
+             phalanges: Annotated[int, typer.Option(
+                 help="add (+n) or remove (−n) phalanges on every finger")] = 0,
+             overwrite: Annotated[bool, typer.Option(help="replace an existing folder")] = False,
+             ) -> None:
+    """Write a procedural hand (URDF + STL meshes) — for default data and hand-design studies."""
+    from pipeline import hand_generator as hg
+    root, _ = context()
+    try:
+        spec = hg.preset(preset)
+    except (KeyError, ValueError):
+        raise HandFolderError(f"unknown preset {preset!r}",
+                              fix="use parallel_jaw, three_finger, four_finger or five_finger") \
+            from None
+    target = user_path(out, root)
+    try:
+        for i in sorted(remove_finger or [], reverse=True):
+            spec = hg.remove_finger(spec, i)
+        if phalanges:
+            spec = hg.change_phalanges(spec, phalanges)
+        spec = dataclasses.replace(spec, name=name or target.name)
+        urdf = hg.write_hand(spec, target, overwrite=overwrite)
+    except (ValueError, IndexError) as e:
+        raise HandFolderError(str(e), path=target, fix="change the generator options") from None
+    echo(f"wrote {urdf}")

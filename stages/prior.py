@@ -1,0 +1,149 @@
+"""``somo-data prior``: the ``prior`` DVC stage — morphology-prior samples per hand.
+
+Reads the hands store, writes ``<prior.dir>/<hand>.zarr`` (schema ``schemas/prior.py``). A hand
+whose store already holds the same configuration hash (hand content + parameters + seed) is
+skipped, so adding one hand to ``data/hands/`` computes only that hand's prior.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import zlib
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+import torch
+import typer
+import zarr
+from tqdm import tqdm
+
+from pipeline.atomic import atomic_path
+from pipeline.errors import ParamsError, SchemaError
+from pipeline.hands_store import StoredHand, open_hands_store, read_hand
+from pipeline.kinematics import HandKinematics
+from pipeline.params import param, resolve_path
+from pipeline.prior import PriorConfig, sample_prior
+from schemas.core import validate_group
+from schemas.prior import PRIOR_STORE
+from stages.common import context, echo, pick_device, reports_errors
+
+
+def config_hash(hand: StoredHand, cfg: dict) -> str:
+    blob = json.dumps({"hand": hand.attrs["content_hash"], "cfg": cfg,
+                       "schema": PRIOR_STORE.version}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def existing_hash(path: Path) -> str | None:
+    try:
+        g = zarr.open_group(str(path), mode="r")
+        return dict(g.attrs).get("config_hash")
+    except Exception:  # missing or unreadable: recompute
+        return None
+
+
+def write_prior(hand: StoredHand, path: Path, *, n: int, chunk: int, cfg: PriorConfig, seed: int,
+                device: torch.device, progress: bool = True) -> float:
+    """Sample ``n`` prior configurations of ``hand`` into ``path``; returns seconds spent."""
+    kin = HandKinematics(hand.kinematic_spec(), device=device)
+    L, J = len(kin.spec.token_links), kin.spec.n_joints
+    conf = {"alpha_low": cfg.alpha_low, "alpha_high": cfg.alpha_high, "sigma": cfg.sigma,
+            "root_rotation": cfg.root_rotation, "n": n, "seed": seed}
+    # one generator per hand, seeded from (seed, hand name): hands are independent of each other
+    gen = torch.Generator().manual_seed((seed * 1_000_003 + zlib.crc32(hand.name.encode()))
+                                        % 2**63)
+    t0 = time.perf_counter()
+    with atomic_path(path) as tmp:
+        g = zarr.open_group(str(tmp), mode="w")
+        c = max(1, min(chunk, n))
+        poses = g.create_array("poses", shape=(n, L, 6), dtype="float32", chunks=(c, L, 6))
+        qs = g.create_array("q", shape=(n, J), dtype="float32", chunks=(c, J))
+        bar = tqdm(total=n, desc=f"prior {hand.name}", unit="sample", unit_scale=True,
+                   leave=False, disable=not progress)
+        for start in range(0, n, c):
+            m = min(c, n - start)
+            p, q = sample_prior(kin, m, cfg, gen)
+            poses[start:start + m] = p.cpu().numpy().astype(np.float32)
+            qs[start:start + m] = q.cpu().numpy().astype(np.float32)
+            bar.update(m)
+        bar.close()
+        attrs = {"schema": PRIOR_STORE.kind, "schema_version": PRIOR_STORE.version,
+                 "hand": hand.name, "link_names": list(kin.spec.token_links),
+                 "joint_names": list(kin.spec.joint_names),
+                 "hand_content_hash": hand.attrs["content_hash"], "config": conf,
+                 "config_hash": config_hash(hand, conf)}
+        g.attrs.update(attrs)
+        validate_group({"poses": poses, "q": qs}, attrs, PRIOR_STORE, path=path)
+    return time.perf_counter() - t0
+
+
+def read_prior(path: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(poses (N, L, 6), q (N, J), attrs) of one prior store, validated."""
+    try:
+        g = zarr.open_group(str(path), mode="r")
+    except Exception:
+        raise SchemaError("not a prior store", path=path, fix="run `somo-data prior`") from None
+    arrays = {k: g[k] for k in g.array_keys()}
+    attrs = dict(g.attrs)
+    validate_group(arrays, attrs, PRIOR_STORE, path=path)
+    return arrays["poses"][...], arrays["q"][...], attrs
+
+
+@reports_errors
+def prior(hand: Annotated[Optional[list[str]], typer.Option(
+              help="only these hands (repeatable) [default: every hand in the store]")] = None,
+          n: Annotated[Optional[int], typer.Option(help="samples per hand [params: prior.n]")]
+          = None,
+          seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
+          store: Annotated[Optional[Path], typer.Option(
+              help="hands store [params: hands.store]")] = None,
+          out: Annotated[Optional[Path], typer.Option(
+              help="output folder, <hand>.zarr each [params: prior.dir]")] = None,
+          device: Annotated[Optional[str], typer.Option(
+              help="auto | cpu | cuda [params: prior.device]")] = None,
+          force: Annotated[bool, typer.Option(help="recompute even if up to date")] = False,
+          ) -> None:
+    """The ``prior`` stage: FK samples of each hand's configuration space (no grasp labels)."""
+    root, params = context()
+    store_p = resolve_path(store, params, "hands.store", root)
+    out_d = resolve_path(out, params, "prior.dir", root)
+    n_ = n if n is not None else param(params, "prior.n", int, root=root)
+    seed_ = seed if seed is not None else param(params, "seed", int, root=root)
+    if n_ < 1:
+        raise ParamsError(f"n must be >= 1, got {n_}", fix="pass a positive --n")
+    try:
+        cfg = PriorConfig(param(params, "prior.alpha_low", float, root=root),
+                          param(params, "prior.alpha_high", float, root=root),
+                          param(params, "prior.sigma", float, root=root),
+                          param(params, "prior.root_rotation", str, root=root))
+    except ValueError as e:
+        raise ParamsError(str(e), path=root / "params.yaml", fix="correct the prior.* values") \
+            from None
+    chunk = param(params, "prior.chunk", int, root=root)
+    dev = pick_device(device or param(params, "prior.device", str, root=root))
+    names = open_hands_store(store_p)
+    chosen = hand or names
+    for h in chosen:
+        if h not in names:
+            raise SchemaError(f"hand {h!r} is not in the hands store (it has {names})",
+                              path=store_p, fix="add its folder to data/hands/ and run "
+                                                "`somo-data hands build`")
+    out_d.mkdir(parents=True, exist_ok=True)
+    if not hand:  # full run: remove priors of hands that are gone
+        for p in out_d.glob("*.zarr"):
+            if p.stem not in names:
+                shutil.rmtree(p)
+    for h in chosen:
+        sh = read_hand(store_p, h)
+        conf = {"alpha_low": cfg.alpha_low, "alpha_high": cfg.alpha_high, "sigma": cfg.sigma,
+                "root_rotation": cfg.root_rotation, "n": n_, "seed": seed_}
+        path = out_d / f"{h}.zarr"
+        if not force and existing_hash(path) == config_hash(sh, conf):
+            echo(f"prior {h}: up to date")
+            continue
+        secs = write_prior(sh, path, n=n_, chunk=chunk, cfg=cfg, seed=seed_, device=dev)
+        echo(f"prior {h}: {n_} samples in {secs:.2f} s ({n_ / secs:,.0f} samples/s, {dev})")
