@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from pipeline.kinematics import HandKinematics
-from pipeline.rotations import euler_xyz_to_matrix, pose_to_vec, random_rotations
+from pipeline.rotations import euler_xyz_to_matrix, matrix_to_axis_angle, random_rotations
 
 ROOT_ROTATIONS = ("uniform", "euler")
 
@@ -74,9 +74,9 @@ def sample_prior(kin: HandKinematics, n: int, cfg: PriorConfig, generator: torch
     """
     q = sample_joints(kin, n, cfg, generator)
     R = sample_root_rotations(n, cfg, generator, dtype=kin.dtype, device=kin.device)
-    root = torch.zeros((n, 4, 4), dtype=kin.dtype, device=kin.device)
-    root[:, :3, :3] = R
-    root[:, 3, 3] = 1.0
     with torch.no_grad():
-        T = kin.link_poses(q, root, mimic=False)   # q already mimic-consistent
-    return pose_to_vec(T), q
+        T = kin.link_poses(q, mimic=False)          # (n, L, 4, 4) root frame; q is consistent
+        # root at the origin: rotate rotations and translations (cheaper than 4×4 products)
+        M = torch.einsum("bij,bljk->blik", R, T[..., :3, :])     # (n, L, 3, 4) = [R·R_l | R·t_l]
+        poses = torch.cat([M[..., 3], matrix_to_axis_angle(M[..., :3])], dim=-1)
+    return poses, q

@@ -30,8 +30,36 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
-    """R: (..., 3, 3) → r: (..., 3), angle in [0, π]."""
-    return rc.quaternion_to_axis_angle(matrix_to_quaternion(R))
+    """R: (..., 3, 3) → r: (..., 3), angle in [0, π] (the SO(3) logarithm).
+
+    Closed form rather than through quaternions (about 3× faster on the prior's hot path, and
+    works on strided views without copying them): the skew part gives ``2 sin θ · axis``; near
+    θ = π, where that vanishes, the axis comes from the symmetric part
+    ``(R + Rᵀ)/2 − cos θ · I = (1 − cos θ) · axis axisᵀ``.
+    """
+    v0 = R[..., 2, 1] - R[..., 1, 2]
+    v1 = R[..., 0, 2] - R[..., 2, 0]
+    v2 = R[..., 1, 0] - R[..., 0, 1]                                 # v = 2 sin θ · axis
+    cos = ((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5).clamp_(-1.0, 1.0)
+    sin = 0.5 * torch.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    theta = torch.atan2(sin, cos)
+    # r = v · θ / (2 sin θ), with the series θ/(2 sin θ) ≈ 1/2 + θ²/12 near 0
+    scale = torch.where(theta < 1e-4, 0.5 + theta * theta / 12.0,
+                        theta / (2.0 * sin.clamp_min(1e-30)))
+    r = torch.stack([v0 * scale, v1 * scale, v2 * scale], dim=-1)
+    near = cos < -0.9999
+    if bool(near.any()):  # near π: these rows are few, handle them apart
+        Rs = R[near]                                                  # (n, 3, 3)
+        c = cos[near]
+        S = 0.5 * (Rs + Rs.transpose(-1, -2))
+        k = torch.diagonal(Rs, dim1=-2, dim2=-1).argmax(dim=-1)
+        col = S[torch.arange(len(k), device=R.device), :, k]          # (n, 3)
+        col = col - torch.nn.functional.one_hot(k, 3).to(R.dtype) * c[:, None]
+        axis = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+        vs = r[near]
+        sgn = torch.where((axis * vs).sum(-1) < 0, -1.0, 1.0).to(R.dtype)
+        r[near] = axis * (sgn * theta[near])[:, None]
+    return r
 
 
 def axis_angle_to_matrix(r: torch.Tensor) -> torch.Tensor:

@@ -12,6 +12,7 @@ import json
 import shutil
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -60,16 +61,32 @@ def write_prior(hand: StoredHand, path: Path, *, n: int, chunk: int, cfg: PriorC
     with atomic_path(path) as tmp:
         g = zarr.open_group(str(tmp), mode="w")
         c = max(1, min(chunk, n))
-        poses = g.create_array("poses", shape=(n, L, 6), dtype="float32", chunks=(c, L, 6))
-        qs = g.create_array("q", shape=(n, J), dtype="float32", chunks=(c, J))
+        # Uncompressed: random poses compress to 0.91–0.97 of their size (zstd/lz4, measured)
+        # at 2–5× the write time.
+        poses = g.create_array("poses", shape=(n, L, 6), dtype="float32", chunks=(c, L, 6),
+                               compressors=None)
+        qs = g.create_array("q", shape=(n, J), dtype="float32", chunks=(c, J), compressors=None)
         bar = tqdm(total=n, desc=f"prior {hand.name}", unit="sample", unit_scale=True,
                    leave=False, disable=not progress)
-        for start in range(0, n, c):
-            m = min(c, n - start)
-            p, q = sample_prior(kin, m, cfg, gen)
-            poses[start:start + m] = p.cpu().numpy().astype(np.float32)
-            qs[start:start + m] = q.cpu().numpy().astype(np.float32)
-            bar.update(m)
+
+        def store(start: int, p: np.ndarray, q: np.ndarray) -> None:
+            poses[start:start + len(p)] = p
+            qs[start:start + len(q)] = q
+
+        # write chunk i in a thread while chunk i+1 is computed (file I/O releases the GIL)
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            pending = None
+            for start in range(0, n, c):
+                m = min(c, n - start)
+                p, q = sample_prior(kin, m, cfg, gen)
+                p_np = p.cpu().numpy().astype(np.float32, copy=False)
+                q_np = q.cpu().numpy().astype(np.float32, copy=False)
+                if pending is not None:
+                    pending.result()
+                pending = pool.submit(store, start, p_np, q_np)
+                bar.update(m)
+            if pending is not None:
+                pending.result()
         bar.close()
         attrs = {"schema": PRIOR_STORE.kind, "schema_version": PRIOR_STORE.version,
                  "hand": hand.name, "link_names": list(kin.spec.token_links),
