@@ -1,0 +1,49 @@
+# somo-data pipeline. `dvc repro` runs every stage whose inputs changed.
+# Stages read parameters from params.yaml; each lists only the keys it reads.
+#
+# Hands are not a foreach/matrix list on purpose: DVC expands foreach from a list written in
+# dvc.yaml/params.yaml, so a hand folder dropped into data/hands/ would need an edit before it
+# ran. Instead `hands` covers every folder and `prior` is incremental per hand (it skips a hand
+# whose content hash and parameters are unchanged; its output folder persists between runs).
+stages:
+  hands:
+    cmd: somo-data hands build
+    deps:
+      - data/hands
+      - pipeline/urdf_model.py
+      - pipeline/mesh_paths.py
+      - pipeline/hand_folder.py
+      - pipeline/hand_model.py
+      - pipeline/link_geometry.py
+      - pipeline/closing.py
+      - pipeline/kinematics.py
+      - pipeline/hand_record.py
+      - pipeline/hands_store.py
+      - stages/hands.py
+      - schemas/hands.py
+    params:
+      - seed
+      - hands.dir
+      - hands.store
+      - hands.manifest
+      - hands.n_points
+    outs:
+      - artifacts/hands.zarr
+      - artifacts/hands.parquet
+
+  prior:
+    cmd: somo-data prior
+    deps:
+      - artifacts/hands.zarr
+      - pipeline/kinematics.py
+      - pipeline/prior.py
+      - pipeline/rotations.py
+      - stages/prior.py
+      - schemas/prior.py
+    params:
+      - seed
+      - hands.store
+      - prior
+    outs:
+      - artifacts/prior:
+          persist: true
