@@ -1,13 +1,20 @@
 """Which way each joint closes the hand, derived from geometry (no per-hand table).
 
-For each independent joint, starting from the *neutral* configuration (every joint at 0 clipped
-into its limits, mimic joints following), move that joint alone to its lower and to its upper
-limit. The token links that move (its subtree, and its mimic followers' subtrees) are compared with
-the links that stay: the limit at which the moving links' surface points lie closer (mean squared
-distance, root frame) to the centroid of the resting links' points closes the hand — fingers curl
-towards the palm, jaws meet, a thumb swings across. If nothing stays (a joint that carries the
-whole hand), the whole hand's spread about its own centroid is used instead. Joints whose motion
-changes the measure by less than 1e-4 of its neutral value get sign 0.
+For each independent joint, move it alone to its lower and to its upper limit and compare how
+close its *moving* token links (its subtree and its mimic followers' subtrees) come to the
+**palm** (:func:`pipeline.hand_model.palm_link`, the link where the hand branches into fingers):
+the limit at which the moving links' surface points lie closer to the palm's surface centroid
+(mean squared distance, root frame) closes the hand — fingers curl in front of the palm, jaws
+meet above it, a thumb swings across it. For joints that move the palm itself (a wrist), the
+moving points are compared with the centroid of the links that stay instead, and if nothing
+stays, the whole hand's spread is used. Joints whose motion changes the measure by less than
+1e-4 of its value get sign 0.
+
+Every joint is tested from the *neutral* configuration (every joint at 0 clipped into its
+limits, mimic joints following), independently of the others. (Sweeping again with the others
+curled was tried: it fixes some proximal joints and breaks distal ones, which then "close" by
+lifting the fingertip off a fist.) This is a kinematic heuristic; stages that have an object
+(filter, synthesis) derive directions towards the object's surface instead.
 
 Canonical vectors: ``q_closed`` puts every joint at its closing limit; ``q_open`` keeps the
 neutral value unless that already is the closing limit, in which case it takes the other limit.
@@ -30,8 +37,12 @@ def _world_points(kin: HandKinematics, q: torch.Tensor, points: torch.Tensor) ->
     return torch.einsum("blij,lpj->blpi", T[..., :3, :3], points) + T[:, :, None, :3, 3]
 
 
-def _closing_measure(p: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
+def _closing_measure(p: torch.Tensor, moved: torch.Tensor, palm: int | None) -> torch.Tensor:
     """p: (B, L, P, 3), moved: (L,) bool → (B,) the quantity that closing decreases."""
+    if palm is not None and not moved[palm] and moved.any():
+        ref = p[:, palm].mean(dim=1)                                   # (B, 3)
+        mov = p[:, moved].reshape(p.shape[0], -1, 3)
+        return ((mov - ref[:, None]) ** 2).sum(-1).mean(-1)
     if moved.all() or not moved.any():
         flat = p.reshape(p.shape[0], -1, 3)
         return ((flat - flat.mean(dim=1, keepdim=True)) ** 2).sum(-1).mean(-1)
@@ -40,9 +51,10 @@ def _closing_measure(p: torch.Tensor, moved: torch.Tensor) -> torch.Tensor:
     return ((mov - rest[:, None]) ** 2).sum(-1).mean(-1)
 
 
-def closing_directions(kin: HandKinematics, points: np.ndarray, *, max_sweeps: int = 6
+def closing_directions(kin: HandKinematics, points: np.ndarray, palm: int | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """points: (L, P, 3) link-frame samples of the token links.
+    """points: (L, P, 3) link-frame samples of the token links; palm: token index of the palm
+    (None: compare with the resting links only).
 
     Returns (closing_sign (J,) int8, q_open (J,) float32, q_closed (J,) float32).
     """
@@ -52,33 +64,21 @@ def closing_directions(kin: HandKinematics, points: np.ndarray, *, max_sweeps: i
     dof = kin.dof_index
     D = dof.numel()
     pts = torch.as_tensor(points, dtype=kin.dtype, device=kin.device)
-    sign_dof = torch.zeros(D, dtype=torch.int8)
-    current = neutral.clone()
+    q = neutral.repeat(2 * D + 1, 1)
+    ar = torch.arange(D)
+    q[2 * ar, dof], q[2 * ar + 1, dof] = lo[dof], hi[dof]
     with torch.no_grad():
-        for _ in range(max_sweeps):
-            changed = False
-            for i in range(D):
-                j = dof[i]
-                q = current.repeat(3, 1)
-                q[0, j], q[1, j], q[2, j] = lo[j], hi[j], neutral[j]
-                p = _world_points(kin, kin.apply_mimic(q), pts)          # (3, L, P, 3)
-                moved = (p[0] - p[1]).abs().amax(dim=(1, 2)) > 1e-9     # (L,)
-                m = _closing_measure(p, moved)
-                new = 0
-                if torch.abs(m[1] - m[0]) > _REL_TOL * m[2]:
-                    new = 1 if m[1] < m[0] else -1
-                if new != int(sign_dof[i]):
-                    sign_dof[i] = new
-                    changed = True
-                current[j] = hi[j] if new > 0 else lo[j] if new < 0 else neutral[j]
-                current = kin.apply_mimic(current[None])[0]
-            if not changed:
-                break
-    closed_dof = current[dof]
+        p = _world_points(kin, kin.apply_mimic(q), pts)              # (2D+1, L, P, 3)
+    sign_dof = torch.zeros(D, dtype=torch.int8)
+    for i in range(D):
+        moved = (p[2 * i] - p[2 * i + 1]).abs().amax(dim=(1, 2)) > 1e-9   # (L,)
+        m = _closing_measure(p[[2 * i, 2 * i + 1, 2 * D]], moved, palm)
+        if torch.abs(m[1] - m[0]) > _REL_TOL * m[2]:
+            sign_dof[i] = 1 if m[1] < m[0] else -1
     n = neutral[dof]
+    closed_dof = torch.where(sign_dof > 0, hi[dof], torch.where(sign_dof < 0, lo[dof], n))
     at_closed = torch.isclose(n, closed_dof) & (sign_dof != 0)
-    other = torch.where(sign_dof > 0, lo[dof], hi[dof])
-    open_dof = torch.where(at_closed, other, n)
+    open_dof = torch.where(at_closed, torch.where(sign_dof > 0, lo[dof], hi[dof]), n)
     q_closed = kin.expand(closed_dof[None])[0]
     q_open = kin.expand(open_dof[None])[0]
     sign = np.zeros(hand.n_joints, dtype=np.int8)

@@ -247,6 +247,28 @@ def build_hand(source: HandSource) -> HandModel:
     )
 
 
+def palm_link(hand: HandModel) -> str:
+    """The hand's palm: walking down from the root frame, the first link where the hand branches
+    into two or more sub-trees that hold moving joints (a wrist chain above it is skipped);
+    the root link when the hand never branches."""
+    robot = hand.robot
+    moving_below: dict[str, bool] = {}
+
+    def has_moving(link: str) -> bool:
+        if link not in moving_below:
+            moving_below[link] = any(j.type != "fixed" or has_moving(j.child)
+                                     for j in robot.child_joints(link))
+        return moving_below[link]
+
+    link = hand.root_link
+    while True:
+        branches = [j for j in robot.child_joints(link)
+                    if j.type != "fixed" or has_moving(j.child)]
+        if len(branches) != 1:
+            return link if link in hand.token_links or not branches else hand.root_link
+        link = branches[0].child
+
+
 def load_hand(path: str | Path, name: str | None = None) -> HandModel:
     """Load the hand in folder (or URDF file) ``path``."""
     return build_hand(locate(path, name))

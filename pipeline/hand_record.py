@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from pipeline.closing import closing_directions
-from pipeline.hand_model import HandModel
+from pipeline.hand_model import HandModel, palm_link
 from pipeline.kinematics import HandKinematics
 from pipeline.link_geometry import MeshCache, link_mesh, link_seed, sample_link_surface
 from pipeline.mesh_paths import MeshResolver
@@ -60,7 +60,9 @@ def compute_hand_record(hand: HandModel, *, n_points: int = 512, seed: int = 0) 
                             "it in hand.yaml (exclude_links: [...])")
     kin = HandKinematics(hand.kinematic_spec(), dtype=torch.float64)
     sub = points[:, :: max(1, n_points // 64), :3]
-    sign, q_open, q_closed = closing_directions(kin, sub)
+    palm = palm_link(hand)
+    sign, q_open, q_closed = closing_directions(
+        kin, sub, hand.token_links.index(palm) if palm in hand.token_links else None)
     for n, s in zip(hand.dof_names, sign[kin.dof_index.numpy()]):
         if s == 0:
             warnings.append(f"joint {n!r}: no closing direction found (its motion does not change "

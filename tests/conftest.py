@@ -18,7 +18,7 @@ def shared_dir() -> Path:
 
 
 def shared_hand_dir(name: str) -> Path:
-    """The folder of real hand ``name`` under ``../shared/assets/hands``; skips the test if absent."""
+    """Folder of real hand ``name`` under ``../shared/assets/hands``; skips the test if absent."""
     d = HANDS_DIR / name
     if not d.is_dir():
         pytest.skip(_SKIP_REASON)
@@ -27,5 +27,5 @@ def shared_hand_dir(name: str) -> Path:
 
 @pytest.fixture(scope="session")
 def shared_hand():
-    """``shared_hand(name)`` → Path of a real hand folder, or skip when ``../shared`` is absent."""
+    """``shared_hand(name)`` → Path of a real hand folder; skips when ``../shared`` is absent."""
     return shared_hand_dir
