@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import sys
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -33,9 +34,23 @@ from schemas.prior import PRIOR_STORE
 from stages.common import context, echo, pick_device, reports_errors
 
 
+def _code_hash() -> str:
+    """Fingerprint of the code that computes a prior: a change to it invalidates every prior."""
+    from pipeline import kinematics, prior as prior_lib, rotations
+    h = hashlib.sha256()
+    for mod in (kinematics, prior_lib, rotations, sys.modules[__name__]):
+        h.update(Path(mod.__file__).read_bytes())
+    return h.hexdigest()
+
+
 def config_hash(hand: StoredHand, cfg: dict) -> str:
-    blob = json.dumps({"hand": hand.attrs["content_hash"], "cfg": cfg,
-                       "schema": PRIOR_STORE.version}, sort_keys=True)
+    """Key of one hand's prior: the hand's kinematics as stored, the parameters, the code."""
+    spec = hand.kinematic_spec()
+    blob = json.dumps({"hand": hand.attrs["content_hash"], "urdf": spec.urdf,
+                       "joints": list(spec.joint_names), "links": list(spec.token_links),
+                       "mimic": spec.mimic, "lower": spec.lower.tolist(),
+                       "upper": spec.upper.tolist(), "cfg": cfg,
+                       "schema": PRIOR_STORE.version, "code": _code_hash()}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
