@@ -52,6 +52,11 @@ def compute_hand_record(hand: HandModel, *, n_points: int = 512, seed: int = 0) 
     points = np.stack([np.concatenate([s.points, s.normals], axis=1) for s in surfaces])
     radius = np.array([s.radius for s in surfaces])
     warnings = list(hand.warnings)
+    if cache.not_urdf_relative:
+        fn, found = next(iter(cache.not_urdf_relative.items()))
+        warnings.append(f"{len(cache.not_urdf_relative)} mesh path(s) are not relative to the "
+                        f"URDF's folder and were found in a parent folder (e.g. {fn!r} → "
+                        f"{found}); other tools may not find them")
     med = float(np.median(radius))
     for name, r in zip(hand.token_links, radius):
         if len(radius) > 2 and r > OVERSIZE_RATIO * med:

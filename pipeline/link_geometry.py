@@ -48,9 +48,13 @@ class MeshCache:
     def __init__(self, resolver: MeshResolver) -> None:
         self.resolver = resolver
         self._cache: dict[Path, trimesh.Trimesh] = {}
+        self.not_urdf_relative: dict[str, Path] = {}  # filename -> where it was found instead
 
     def load(self, filename: str, line: int | None) -> trimesh.Trimesh:
         path = self.resolver.resolve(filename, line=line)
+        first = self.resolver.candidates(filename)[0]
+        if path != first and not filename.startswith(("package://", "file://", "/")):
+            self.not_urdf_relative[filename] = path
         if path not in self._cache:
             try:
                 m = trimesh.load(path, force="mesh", process=True)

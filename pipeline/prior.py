@@ -75,8 +75,10 @@ def sample_prior(kin: HandKinematics, n: int, cfg: PriorConfig, generator: torch
     q = sample_joints(kin, n, cfg, generator)
     R = sample_root_rotations(n, cfg, generator, dtype=kin.dtype, device=kin.device)
     with torch.no_grad():
-        T = kin.link_poses(q, mimic=False)          # (n, L, 4, 4) root frame; q is consistent
-        # root at the origin: rotate rotations and translations (cheaper than 4×4 products)
-        M = torch.einsum("bij,bljk->blik", R, T[..., :3, :])     # (n, L, 3, 4) = [R·R_l | R·t_l]
+        # hot path: pk's frames (F, n, 4, 4) → token rows [R_l | t_l] (L, n, 3, 4), rotated by
+        # the root (its translation is 0) in one product; q is already mimic-consistent
+        F = kin.chain.forward_kinematics_tensor(q)
+        top = F[:, :, :3, :].index_select(0, kin.frame_index)
+        M = torch.einsum("bij,lbjk->blik", R, top)                 # (n, L, 3, 4)
         poses = torch.cat([M[..., 3], matrix_to_axis_angle(M[..., :3])], dim=-1)
     return poses, q

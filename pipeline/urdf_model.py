@@ -278,13 +278,12 @@ def _geometry(shape_el, path) -> Geometry | None:
                     fix="use box, cylinder, sphere, capsule or mesh")
 
 
-def _shapes(link_el, tag: str, path, warnings: list[str]) -> tuple[Shape, ...]:
+def _shapes(link_el, tag: str, path, skipped: list[tuple[str, str, int]]) -> tuple[Shape, ...]:
     out = []
     for s in link_el.findall(tag):
         geom = _geometry(s, path)
         if geom is None:
-            warnings.append(f"line {s.sourceline}: <{tag}> of link {link_el.get('name')!r} has no "
-                            "<geometry>; skipped")
+            skipped.append((tag, link_el.get("name"), s.sourceline))
             continue
         out.append(Shape(geom, _origin(s, path), s.sourceline))
     return tuple(out)
@@ -456,7 +455,7 @@ def _check_tree(links: list[Link], joints: list[Joint], path, warnings: list[str
 
 def _check_mimic(joints: list[Joint], path) -> None:
     by_name = {j.name: j for j in joints}
-    for j in joints:
+    for j in joints:  # every leader exists and moves, before any chain is followed
         if j.mimic is None:
             continue
         leader = by_name.get(j.mimic.joint)
@@ -466,6 +465,10 @@ def _check_mimic(joints: list[Joint], path) -> None:
         if leader.type == "fixed":
             raise URDFError(f"joint {j.name!r} mimics fixed joint {leader.name!r}", path=path,
                             line=j.line, fix="name a moving joint in <mimic joint=…/>")
+    for j in joints:
+        if j.mimic is None:
+            continue
+        leader = by_name[j.mimic.joint]
         seen = {j.name}
         while leader.mimic is not None:
             if leader.name in seen:
@@ -485,6 +488,7 @@ def parse_urdf_text(text: str, path: Path | None = None, warnings: list[str] | N
         raise URDFError(f"the root element is <{root.tag}>, not <robot>", path=path,
                         line=root.sourceline, fix="a URDF file has one <robot> element")
     links: list[Link] = []
+    skipped: list[tuple[str, str, int]] = []
     for el in root.findall("link"):
         name = el.get("name")
         if not name:
@@ -493,9 +497,13 @@ def parse_urdf_text(text: str, path: Path | None = None, warnings: list[str] | N
         if any(l.name == name for l in links):
             raise URDFError(f"link name {name!r} is used twice", path=path, line=el.sourceline,
                             fix="give every link a unique name")
-        links.append(Link(name, _shapes(el, "visual", path, warnings),
-                          _shapes(el, "collision", path, warnings), _inertial(el, path),
+        links.append(Link(name, _shapes(el, "visual", path, skipped),
+                          _shapes(el, "collision", path, skipped), _inertial(el, path),
                           el.sourceline))
+    if skipped:
+        names = ", ".join(dict.fromkeys(repr(n) for _, n, _ in skipped))
+        warnings.append(f"line {skipped[0][2]}: {len(skipped)} <visual>/<collision> element(s) "
+                        f"without <geometry> skipped (links {names})")
     if not links:
         raise URDFError("the URDF has no <link>", path=path, fix="a hand needs at least one link")
     joints = [_joint(el, path) for el in root.findall("joint")]

@@ -16,7 +16,7 @@ from pipeline.hand_model import load_hand
 from pipeline.hand_record import HandRecord, compute_hand_record
 from pipeline.hands_store import write_hands
 from pipeline.params import param, resolve_path
-from stages.common import context, echo, reports_errors, user_path, warn
+from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
                                              "generate procedural hands.")
@@ -96,7 +96,7 @@ def check(path: Annotated[Path, typer.Argument(help="hand folder or .urdf file")
 
 def build_records(folders: list[Path], *, n_points: int, seed: int) -> list[HandRecord]:
     records = []
-    for f in tqdm(folders, desc="hands", unit="hand", leave=False):
+    for f in tqdm(folders, desc="hands", unit="hand", leave=False, disable=not stderr_is_tty()):
         records.append(compute_hand_record(load_hand(f), n_points=n_points, seed=seed))
     return records
 

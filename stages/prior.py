@@ -31,7 +31,7 @@ from pipeline.params import param, resolve_path
 from pipeline.prior import PriorConfig, sample_prior
 from schemas.core import validate_group
 from schemas.prior import PRIOR_STORE
-from stages.common import context, echo, pick_device, reports_errors
+from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty
 
 
 def _code_hash() -> str:
@@ -177,5 +177,6 @@ def prior(hand: Annotated[Optional[list[str]], typer.Option(
         if not force and existing_hash(path) == config_hash(sh, conf):
             echo(f"prior {h}: up to date")
             continue
-        secs = write_prior(sh, path, n=n_, chunk=chunk, cfg=cfg, seed=seed_, device=dev)
+        secs = write_prior(sh, path, n=n_, chunk=chunk, cfg=cfg, seed=seed_, device=dev,
+                           progress=stderr_is_tty())
         echo(f"prior {h}: {n_} samples in {secs:.2f} s ({n_ / secs:,.0f} samples/s, {dev})")
