@@ -19,6 +19,7 @@ stages:
       - pipeline/kinematics.py
       - pipeline/hand_record.py
       - pipeline/hands_store.py
+      - pipeline/zarr_store.py
       - stages/hands.py
       - schemas/hands.py
     params:
@@ -30,6 +31,26 @@ stages:
     outs:
       - artifacts/hands.zarr
       - artifacts/hands.parquet
+
+  objects:
+    cmd: somo-data objects build
+    deps:
+      - data/objects
+      - pipeline/object_folder.py
+      - pipeline/object_geometry.py
+      - pipeline/object_sdf.py
+      - pipeline/convex_decomposition.py
+      - pipeline/object_record.py
+      - pipeline/objects_store.py
+      - pipeline/zarr_store.py
+      - stages/objects.py
+      - schemas/objects.py
+    params:
+      - seed
+      - objects
+    outs:
+      - artifacts/objects.zarr
+      - artifacts/objects.parquet
 
   prior:
     cmd: somo-data prior

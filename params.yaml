@@ -8,6 +8,23 @@ hands:
   manifest: artifacts/hands.parquet
   n_points: 512                # K surface points (+ normals) per token link, every link alike
 
+objects:
+  dir: data/objects            # <dataset>/<name>/ folders: a mesh (+ optional object.yaml)
+  store: artifacts/objects.zarr
+  manifest: artifacts/objects.parquet
+  cache: .cache/decomposition  # convex decompositions by mesh hash (survives reruns)
+  n_points: 65536              # surface samples (+ normals) per object
+  density: 500.0               # kg/m³ (D(R,O)'s value); object.yaml may override
+  sdf_resolution: 64           # signed-distance grid points along the longest side
+  sdf_margin: 0.02             # m of grid beyond the bounding box
+  decomposition:
+    method: coacd              # coacd | vhacd
+    threshold: 0.1             # CoACD concavity threshold (smaller: more, tighter parts)
+    max_parts: 16
+    preprocess_resolution: 30
+    mcts_iterations: 60        # CoACD search budget (its default 150 is ~3x slower)
+    mcts_depth: 2
+
 prior:
   dir: artifacts/prior         # <hand>.zarr per hand
   n: 20000                     # FK samples per hand

@@ -6,19 +6,15 @@ validate before the atomic rename; readers validate on open.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
-import zarr
 
-from pipeline.atomic import atomic_path
 from pipeline.errors import SchemaError
 from pipeline.hand_record import HandRecord
 from pipeline.kinematics import KinematicSpec
-from schemas.core import validate_group, validate_table
+from pipeline.zarr_store import StoredGroup, open_store, read_group, write_manifest, write_store
 from schemas.hands import HAND_GROUP, HANDS_MANIFEST, HANDS_STORE
 
 
@@ -45,7 +41,6 @@ def _group_payload(rec: HandRecord, project_root: Path) -> tuple[dict[str, np.nd
         "q_closed": rec.q_closed.astype(np.float32),
     }
     attrs = {
-        "schema": HAND_GROUP.kind, "schema_version": HAND_GROUP.version,
         "name": h.name,
         "link_names": list(h.token_links),
         "link_parents": list(h.link_parents),
@@ -84,37 +79,13 @@ def manifest_table(records: list[HandRecord], project_root: Path) -> pa.Table:
 def write_hands(records: list[HandRecord], store: Path, manifest: Path, *,
                 project_root: Path) -> None:
     """Write every hand to ``store`` and the manifest to ``manifest``, atomically each."""
-    names = [r.hand.name for r in records]
-    if len(set(names)) != len(names):
-        dup = sorted({n for n in names if names.count(n) > 1})
-        raise SchemaError(f"two hands are named {dup[0]!r}", path=store,
-                          fix="rename one of the hand folders")
-    with atomic_path(store) as tmp:
-        root = zarr.open_group(str(tmp), mode="w")
-        root.attrs.update({"schema": HANDS_STORE.kind, "schema_version": HANDS_STORE.version,
-                           "hands": names})
-        for rec in records:
-            arrays, attrs = _group_payload(rec, project_root)
-            validate_group(arrays, attrs, HAND_GROUP, path=store, group=rec.hand.name)
-            g = root.create_group(rec.hand.name)
-            for k, v in arrays.items():
-                g.create_array(k, data=v, chunks=v.shape or (1,))
-            g.attrs.update(attrs)
-        open_hands_store(tmp)  # re-read and validate what was written
-    table = manifest_table(records, project_root)
-    validate_table(table, HANDS_MANIFEST, path=manifest)
-    with atomic_path(manifest) as tmp:
-        pq.write_table(table, tmp)
+    write_store(store, HANDS_STORE, HAND_GROUP, "hands",
+                ((r.hand.name, *_group_payload(r, project_root)) for r in records))
+    write_manifest(manifest_table(records, project_root), HANDS_MANIFEST, manifest)
 
 
-@dataclass(frozen=True)
-class StoredHand:
-    """One hand read back from the store: ``arrays`` (numpy), ``attrs``, resolved ``dims``."""
-
-    name: str
-    arrays: dict[str, np.ndarray]
-    attrs: dict
-    dims: dict[str, int]
+class StoredHand(StoredGroup):
+    """One hand read back from the store."""
 
     def kinematic_spec(self) -> KinematicSpec:
         a = self.attrs
@@ -126,32 +97,18 @@ class StoredHand:
 
 def open_hands_store(store: Path) -> list[str]:
     """Validate the store's root and every group; return the hand names."""
-    store = Path(store)
-    if not store.exists():
-        raise SchemaError("hands store does not exist", path=store,
-                          fix="run `somo-data hands build` (or dvc repro) first")
-    try:
-        root = zarr.open_group(str(store), mode="r")
-    except Exception as e:  # zarr raises several types for a non-store
-        raise SchemaError(f"not a Zarr store ({type(e).__name__})", path=store,
-                          fix="run `somo-data hands build` to rebuild it") from None
-    attrs = dict(root.attrs)
-    validate_group({}, attrs, HANDS_STORE, path=store)
-    for name in attrs["hands"]:
-        read_hand(store, name, _root=root)
-    return list(attrs["hands"])
+    return open_store(store, HANDS_STORE, HAND_GROUP, "hands")
 
 
-def read_hand(store: Path, name: str, _root=None) -> StoredHand:
+def read_hand(store: Path, name: str) -> StoredHand:
     """Read and validate hand ``name`` from ``store``."""
-    root = _root if _root is not None else zarr.open_group(str(store), mode="r")
-    if name not in root:
-        known = list(dict(root.attrs).get("hands", []))
-        raise SchemaError(f"hand {name!r} is not in the hands store (it has {known})",
-                          path=store, fix="add its folder to data/hands/ and rerun "
-                                          "`somo-data hands build`")
-    g = root[name]
-    arrays = {k: g[k] for k in g.array_keys()}
-    attrs = dict(g.attrs)
-    dims = validate_group(arrays, attrs, HAND_GROUP, path=store, group=name)
-    return StoredHand(name, {k: a[...] for k, a in arrays.items()}, attrs, dims)
+    try:
+        g = read_group(store, name, HAND_GROUP)
+    except SchemaError as e:
+        if "is not in the store" in e.what:
+            known = open_store(store, HANDS_STORE, HAND_GROUP, "hands", check_groups=False)
+            raise SchemaError(f"hand {name!r} is not in the hands store (it has {known})",
+                              path=store, fix="add its folder to data/hands/ and rerun "
+                                              "`somo-data hands build`") from None
+        raise
+    return StoredHand(g.name, g.arrays, g.attrs, g.dims)

@@ -1,0 +1,479 @@
+"""Schema of imported grasps: ``<name>.parquet`` (one row per grasp), its rejects file and the
+optional contact-map sidecar ``<name>.cmap.zarr``.
+
+Frames and units (also written into every file's metadata, :data:`FRAMES`):
+
+- The **object frame** is the object mesh file's own coordinates, identity pose, unscaled
+  (the CMap convention). ``object`` names it as ``<dataset>+<name>`` (e.g. ``ycb+pear``).
+- ``root_t`` (3,) metres and ``root_quat`` (4,) unit quaternion ``wxyz`` with ``w >= 0`` place
+  the hand's **root frame** (the link after the six virtual root joints, ``root_link`` in the
+  metadata) in the object frame: ``p_obj = R(root_quat) · p_root + root_t``.
+- ``q`` (J,) joint values (rad, or m for prismatic joints) in the hand's canonical order
+  (``joint_names`` in the metadata = pytorch-kinematics depth-first order), every non-fixed joint,
+  mimic joints included **as stored** in the source (they may violate the mimic relation).
+- Provenance: ``source`` (path relative to the project root when inside it), ``source_index``
+  (tuple index in the source's ``metadata`` list), ``source_format``, ``source_robot`` and
+  ``source_root`` — the root rotation exactly as stored (3 intrinsic-XYZ Euler angles or 6 rot6d
+  values), which the exporter writes back bit for bit.
+
+``grasp_id`` = the first 16 hex digits of ``sha256(hand NUL object NUL root_t root_quat q)``, the
+numbers as little-endian float32 bytes: a content hash, stable across re-imports.
+
+File-level key/value metadata (key :data:`META_KEY`, JSON): ``schema``, ``schema_version``,
+``pose_repr`` (``quat_wxyz``), ``frames``, ``hands`` = ``{hand: {joint_names, content_hash,
+root_link}}``, ``contact_maps`` (sidecar file name or null), ``sources`` (per source file: path,
+format, ``cmap_func`` when the source's ``info`` records one).
+
+Readers refuse a file whose hands (joint names, content hash) differ from the hands store
+(:func:`read_grasps`); :func:`validate_grasps` re-derives every per-row invariant.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline.atomic import atomic_path
+from pipeline.errors import SchemaError
+from schemas.core import ArraySpec, AttrSpec, GroupSpec, validate_group, validate_table
+
+META_KEY = b"somo"
+SPLITS = ("train", "validate", "unassigned")
+SOURCE_FORMATS = ("cmap", "cmap-filtered", "multidex")
+REJECT_REASONS = ("unknown_robot", "wrong_length", "non_finite", "out_of_limits", "bad_rotation",
+                  "malformed_row")
+# values of the stored root rotation per source format (Euler XYZ or rot6d)
+SOURCE_ROOT_LEN = {"cmap": 6, "cmap-filtered": 3, "multidex": 6}
+POST_SIM = {"cmap": False, "cmap-filtered": True, "multidex": False}
+QUAT_TOL = 1e-5
+
+FRAMES = ("object frame = the object mesh file's coordinates, identity pose, unscaled; "
+          "root_t (m) and root_quat (wxyz, w >= 0) place the hand root frame (root_link, the link "
+          "after the six virtual root joints) in it: p_obj = R(root_quat) @ p_root + root_t; "
+          "q in joint_names order (rad or m), mimic joints as stored; source_root = the root "
+          "rotation as stored: 3 intrinsic XYZ Euler angles (R = Rx Ry Rz) or rot6d "
+          "[R00, R10, R20, R01, R11, R21]")
+
+GRASPS_SCHEMA = pa.schema([
+    pa.field("grasp_id", pa.string(), nullable=False),
+    pa.field("hand", pa.string(), nullable=False),
+    pa.field("object", pa.string(), nullable=False),
+    pa.field("split", pa.string(), nullable=False),
+    pa.field("root_t", pa.list_(pa.float32(), 3), nullable=False),
+    pa.field("root_quat", pa.list_(pa.float32(), 4), nullable=False),
+    pa.field("q", pa.list_(pa.float32()), nullable=False),
+    pa.field("source", pa.string(), nullable=False),
+    pa.field("source_index", pa.int64(), nullable=False),
+    pa.field("source_format", pa.string(), nullable=False),
+    pa.field("source_robot", pa.string(), nullable=False),
+    pa.field("source_root", pa.list_(pa.float32()), nullable=False),
+    pa.field("is_post_sim", pa.bool_(), nullable=False),
+    pa.field("importer_version", pa.string(), nullable=False),
+])
+
+GRASPS_META: dict[str, Any] = {
+    "schema": "somo.grasps",
+    "schema_version": 1,
+    "pose_repr": "quat_wxyz",
+    "frames": FRAMES,
+    "columns": {
+        "grasp_id": "sha256(hand NUL object NUL root_t root_quat q as float32 LE)[:16 hex]",
+        "hand": "hand name in the hands store (metadata hands[hand] gives joint_names)",
+        "object": "<dataset>+<name>, object frame = mesh coordinates, unscaled",
+        "split": "train | validate | unassigned (from the split file, by object name)",
+        "root_t": "(3,) float32 m, root-frame origin in the object frame",
+        "root_quat": "(4,) float32 wxyz, w >= 0, rotation of the root frame in the object frame",
+        "q": "(J,) float32 rad | m, canonical joint order, mimic joints as stored",
+        "source": "source file, relative to the project root when inside it",
+        "source_index": "tuple index in the source's metadata list",
+        "source_format": "cmap | cmap-filtered | multidex",
+        "source_robot": "robot name as written in the source",
+        "source_root": "(3,) Euler XYZ rad or (6,) rot6d, the root rotation exactly as stored",
+        "is_post_sim": "True for cmap-filtered (D(R,O) stores post-simulation poses)",
+        "importer_version": "somo-data version and importer revision that wrote the row",
+    },
+}
+
+REJECTS_SCHEMA = pa.schema([
+    pa.field("source", pa.string(), nullable=False),
+    pa.field("source_index", pa.int64(), nullable=False),
+    pa.field("source_robot", pa.string(), nullable=False),
+    pa.field("object", pa.string(), nullable=False),
+    pa.field("reason", pa.string(), nullable=False),
+    pa.field("detail", pa.string(), nullable=False),
+])
+
+REJECTS_META: dict[str, Any] = {
+    "schema": "somo.grasp_rejects",
+    "schema_version": 1,
+    "reasons": {
+        "unknown_robot": "no hand for the robot name (store or --hand-map)",
+        "wrong_length": "q length fits no layout for the robot's hand, or another layout than "
+                        "the file's",
+        "non_finite": "NaN or inf in q or in the contact map",
+        "out_of_limits": "a joint beyond its URDF limit by more than the tolerance",
+        "bad_rotation": "a degenerate rot6d (zero or parallel columns)",
+        "malformed_row": "not a (q, object, robot) / (cmap, q, object, robot) tuple of a "
+                         "1-D float tensor and strings",
+    },
+}
+
+# Contact maps of 4-tuple sources: ``<grasps stem>.cmap.zarr``.
+CMAP_STORE = GroupSpec(
+    kind="somo.grasp_cmaps",
+    version=1,
+    arrays=(
+        ArraySpec("cmap", "float32", ("M", "P"), "per-point contact value in [0, 1], aligned "
+                                                 "with the object's point cloud"),
+        ArraySpec("row", "int64", ("M",), "row of the grasps Parquet this map belongs to"),
+        ArraySpec("grasp_key", "uint64", ("M",), "grasp_id of that row as an integer (16 hex)"),
+    ),
+    attrs=(
+        AttrSpec("grasps", str, doc="file name of the grasps Parquet"),
+        AttrSpec("point_shape", list, doc="shape of one stored map in the source, e.g. [2048, 1]"),
+    ),
+)
+
+
+# --------------------------------------------------------------------------- ids
+
+
+def grasp_digests(hand: np.ndarray, obj: np.ndarray, root_t: np.ndarray, root_quat: np.ndarray,
+                  q_values: np.ndarray, q_offsets: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Content hashes of N grasps.
+
+    Args:
+        hand, obj: (N,) str.
+        root_t: (N, 3) float32 m; root_quat: (N, 4) float32 wxyz.
+        q_values: flat float32 joint values; q_offsets: (N + 1,) row boundaries into them.
+
+    Returns:
+        (ids, keys): N hex strings of 16 digits, and the same 64 bits as (N,) uint64.
+    """
+    n = len(hand)
+    pose = np.concatenate([np.asarray(root_t, dtype="<f4").reshape(n, 3),
+                           np.asarray(root_quat, dtype="<f4").reshape(n, 4)], axis=1)
+    pose = np.ascontiguousarray(pose).view(np.uint8)                      # (N, 28)
+    pb = pose.tobytes()
+    qb = np.ascontiguousarray(q_values, dtype="<f4").tobytes()
+    ob = (np.asarray(q_offsets, dtype=np.int64) * 4).tolist()
+    prefix: dict[tuple[str, str], bytes] = {}
+    ids: list[str] = []
+    heads = bytearray()
+    sha = hashlib.sha256
+    for i, (h, o) in enumerate(zip(hand.tolist(), obj.tolist())):
+        p = prefix.get((h, o))
+        if p is None:
+            p = prefix[(h, o)] = h.encode() + b"\0" + o.encode() + b"\0"
+        d = sha(p + pb[28 * i:28 * i + 28] + qb[ob[i]:ob[i + 1]]).digest()[:8]
+        ids.append(d.hex())
+        heads += d
+    return ids, np.frombuffer(bytes(heads), dtype=">u8").astype(np.uint64)
+
+
+def ids_to_keys(ids: list[str] | np.ndarray) -> np.ndarray:
+    """16-hex grasp ids → (N,) uint64."""
+    return np.frombuffer(bytes.fromhex("".join(ids)), dtype=">u8").astype(np.uint64)
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+def _check_hands_meta(hands_meta: Any, path: Path | None) -> None:
+    if not isinstance(hands_meta, dict):
+        raise SchemaError("metadata 'hands' is not a mapping", path=path,
+                          fix="re-import the source with `somo-data import`")
+    for h, m in hands_meta.items():
+        ok = (isinstance(m, dict) and isinstance(m.get("joint_names"), list)
+              and all(isinstance(n, str) for n in m["joint_names"])
+              and isinstance(m.get("content_hash"), str) and isinstance(m.get("root_link"), str))
+        if not ok:
+            raise SchemaError(f"metadata of hand {h!r} needs joint_names (list of str), "
+                              "content_hash and root_link (str)", path=path,
+                              fix="re-import the source with `somo-data import`")
+
+
+def file_meta(table_schema: pa.Schema, path: Path) -> dict[str, Any]:
+    """The somo metadata of a grasps file, checked for kind, version and required keys."""
+    raw = (table_schema.metadata or {}).get(META_KEY)
+    if raw is None:
+        raise SchemaError("not a somo-data grasps file (no 'somo' metadata)", path=path,
+                          fix="point the command at a file written by `somo-data import`")
+    try:
+        meta = json.loads(raw)
+    except ValueError:
+        raise SchemaError("the 'somo' metadata is not valid JSON", path=path,
+                          fix="re-import the source with `somo-data import`") from None
+    if meta.get("schema") != GRASPS_META["schema"]:
+        raise SchemaError(f"is a {meta.get('schema')!r} file, expected "
+                          f"{GRASPS_META['schema']!r}", path=path,
+                          fix="point the command at a grasps file")
+    if meta.get("schema_version") != GRASPS_META["schema_version"]:
+        raise SchemaError(f"has schema version {meta.get('schema_version')!r}, this somo-data "
+                          f"reads version {GRASPS_META['schema_version']}", path=path,
+                          fix="re-import the source with this version (`somo-data import`)")
+    if meta.get("pose_repr") != "quat_wxyz":
+        raise SchemaError(f"pose_repr is {meta.get('pose_repr')!r}, expected 'quat_wxyz'",
+                          path=path, fix="re-import the source with `somo-data import`")
+    _check_hands_meta(meta.get("hands"), path)
+    return meta
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def list_column(col: pa.ChunkedArray | pa.Array) -> tuple[np.ndarray, np.ndarray]:
+    """A list<float32> column → (flat values, (N + 1,) offsets)."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    offsets = arr.offsets.to_numpy().astype(np.int64)
+    values = arr.values.to_numpy(zero_copy_only=False)
+    return values[offsets[0]:offsets[-1]], offsets - offsets[0]
+
+
+def _codes(col: pa.ChunkedArray) -> tuple[np.ndarray, list[str]]:
+    """A string column → ((N,) int codes, distinct values) via Arrow dictionary encoding."""
+    enc = col.combine_chunks().dictionary_encode()
+    return (enc.indices.to_numpy(zero_copy_only=False).astype(np.int64),
+            enc.dictionary.to_pylist())
+
+
+def _fixed(col: pa.ChunkedArray, width: int) -> np.ndarray:
+    """A fixed_size_list<float32, width> column → (N, width)."""
+    return col.combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
+
+
+def _fail(what: str, rows: np.ndarray, table: pa.Table, path: Path | None) -> None:
+    bad = np.flatnonzero(rows)
+    if len(bad):
+        i = int(bad[0])
+        idx = table.column("source_index")[i].as_py()
+        raise SchemaError(f"{len(bad)} row(s) {what} (first: row {i}, source_index {idx})",
+                          path=path, fix="re-import the source with `somo-data import`")
+
+
+def check_rows(table: pa.Table, meta: dict[str, Any], *, path: Path | None = None,
+               recompute_ids: bool = True) -> None:
+    """Every per-row invariant: q length = the hand's joint count, unit quaternions with
+    w >= 0 (1e-5), finite numbers, allowed split / format values, source_root length and
+    is_post_sim consistent with source_format, and (``recompute_ids``) grasp_id = content hash."""
+    validate_table(table, GRASPS_SCHEMA, path=path)
+    nulls = [f.name for f in GRASPS_SCHEMA if table.column(f.name).null_count]
+    if nulls:
+        raise SchemaError(f"null values in column(s) {nulls}", path=path,
+                          fix="re-import the source with `somo-data import`")
+    hands = meta["hands"]
+    hand_code, hand_names = _codes(table.column("hand"))
+    unknown = sorted(set(hand_names) - set(hands))
+    if unknown:
+        raise SchemaError(f"rows of hand(s) {unknown} but the metadata lists no joint names "
+                          "for them", path=path, fix="re-import the source with `somo-data import`")
+    for name, allowed in (("split", SPLITS), ("source_format", SOURCE_FORMATS)):
+        vals = table.column(name)
+        _fail(f"have a {name} outside {list(allowed)}",
+              ~pc.is_in(vals, value_set=pa.array(allowed)).to_numpy(zero_copy_only=False),
+              table, path)
+    qv, qo = list_column(table.column("q"))
+    n_j = np.array([len(hands[h]["joint_names"]) for h in hand_names], np.int64)[hand_code]
+    _fail("have a q length different from their hand's joint count", np.diff(qo) != n_j,
+          table, path)
+    t = _fixed(table.column("root_t"), 3)
+    quat = _fixed(table.column("root_quat"), 4)
+    rv, ro = list_column(table.column("source_root"))
+    fmt_code, fmt_names = _codes(table.column("source_format"))
+    want = np.array([SOURCE_ROOT_LEN[f] for f in fmt_names], np.int64)[fmt_code]
+    _fail("have a source_root length that does not match their source_format",
+          np.diff(ro) != want, table, path)
+    post = table.column("is_post_sim").to_numpy(zero_copy_only=False)
+    want_post = np.array([POST_SIM[f] for f in fmt_names], bool)[fmt_code]
+    _fail("have is_post_sim inconsistent with their source_format", post != want_post,
+          table, path)
+    hand = np.array(hand_names, dtype=object)[hand_code]
+    finite = np.isfinite(t).all(1) & np.isfinite(quat).all(1)
+    row_of_q = np.repeat(np.arange(len(hand)), np.diff(qo))
+    finite &= np.bincount(row_of_q, weights=~np.isfinite(qv), minlength=len(hand)) == 0
+    row_of_r = np.repeat(np.arange(len(hand)), np.diff(ro))
+    finite &= np.bincount(row_of_r, weights=~np.isfinite(rv), minlength=len(hand)) == 0
+    _fail("hold NaN or inf", ~finite, table, path)
+    norm = np.linalg.norm(quat.astype(np.float64), axis=1)
+    _fail(f"have a root_quat that is not a unit quaternion (tolerance {QUAT_TOL})",
+          np.abs(norm - 1.0) > QUAT_TOL, table, path)
+    _fail("have a root_quat with w < 0", quat[:, 0] < 0, table, path)
+    if recompute_ids:
+        obj = table.column("object").to_numpy(zero_copy_only=False)
+        ids, _ = grasp_digests(hand, obj, t, quat, qv, qo)
+        stored = table.column("grasp_id").to_numpy(zero_copy_only=False)
+        _fail("have a grasp_id that does not match their content", stored != np.array(ids),
+              table, path)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def write_grasps(table: pa.Table, path: Path, hands_meta: dict[str, dict], *,
+                 extra: dict[str, Any] | None = None) -> None:
+    """Validate ``table`` (schema + every row invariant except the id recomputation) and write
+    it atomically with the file-level metadata.
+
+    Args:
+        table: rows in :data:`GRASPS_SCHEMA`.
+        path: the ``.parquet`` file.
+        hands_meta: ``{hand: {"joint_names": [...], "content_hash": str, "root_link": str}}``
+            for every hand in ``table`` (more are allowed).
+        extra: more metadata keys (``contact_maps``, ``sources``).
+    """
+    path = Path(path)
+    _check_hands_meta(hands_meta, path)
+    meta = {k: v for k, v in GRASPS_META.items() if k != "columns"}
+    meta.update({"hands": hands_meta, "contact_maps": None, "sources": []})
+    meta.update(extra or {})
+    check_rows(table, meta, path=path, recompute_ids=False)
+    table = table.cast(GRASPS_SCHEMA).replace_schema_metadata(
+        {META_KEY: json.dumps(meta, sort_keys=True).encode()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def read_grasps(path: Path, hands_store: Path | None = None) -> tuple[pa.Table, dict[str, Any]]:
+    """Read a grasps file: schema and metadata checked; with ``hands_store``, refuse a file
+    whose hands differ from the store (joint names in order, content hash).
+
+    Returns:
+        (table, metadata dict).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise SchemaError("grasps file does not exist", path=path,
+                          fix="run `somo-data import` first or correct the path")
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise SchemaError(f"not a Parquet file ({str(e).splitlines()[0][:80]})", path=path,
+                          fix="point the command at a file written by `somo-data import`") \
+            from None
+    meta = file_meta(table.schema, path)
+    validate_table(table, GRASPS_SCHEMA, path=path)
+    if hands_store is not None:
+        check_hands_match(meta, hands_store, path)
+    return table, meta
+
+
+def check_hands_match(meta: dict[str, Any], hands_store: Path, path: Path) -> None:
+    """SchemaError unless every hand of the file has the store's joint names and content hash."""
+    from pipeline.hands_store import open_hands_store, read_hand
+
+    names = open_hands_store(hands_store)
+    for h, m in meta["hands"].items():
+        if h not in names:
+            raise SchemaError(f"hand {h!r} is not in the hands store {hands_store}", path=path,
+                              fix="add the hand folder the data was imported with to the "
+                                  "hands folder and rebuild the store (somo-data hands build)")
+        stored = read_hand(hands_store, h).attrs
+        mine, theirs = list(m["joint_names"]), list(stored["joint_names"])
+        if mine != theirs:
+            diff = [f"{i}: {a!r} vs {b!r}" for i, (a, b) in enumerate(zip(mine, theirs))
+                    if a != b]
+            if len(mine) != len(theirs):
+                diff.append(f"{len(mine)} joints in the file vs {len(theirs)} in the store")
+            missing = sorted(set(theirs) - set(mine))
+            extra = sorted(set(mine) - set(theirs))
+            if missing or extra:
+                diff.append(f"only in the store {missing}, only in the file {extra}")
+            raise SchemaError(f"hand {h!r}: the file's joint names differ from the hands "
+                              f"store's (file vs store: {'; '.join(diff[:6])})", path=path,
+                              fix="re-import the source against this hands store, or use the "
+                                  "store built from the URDF the data was imported with")
+        if m["content_hash"] != stored["content_hash"]:
+            raise SchemaError(f"hand {h!r}: content hash {m['content_hash'][:12]}… in the file "
+                              f"differs from {stored['content_hash'][:12]}… in the hands store "
+                              "(the hand folder changed since the import)", path=path,
+                              fix="re-import the source (somo-data import) or restore the hand "
+                                  "folder the data was imported with")
+
+
+def validate_grasps(path: Path, store: Path) -> dict[str, Any]:
+    """Re-derive everything about a grasps file against the hands store: hands match, every
+    row invariant (:func:`check_rows`, grasp ids recomputed), and the contact-map sidecar (rows
+    in range, keys equal to the rows' grasp ids).
+
+    Returns:
+        a summary: ``rows``, ``hands`` {hand: rows}, ``duplicate_ids``, ``contact_maps``.
+    """
+    path = Path(path)
+    table, meta = read_grasps(path, store)
+    check_rows(table, meta, path=path, recompute_ids=True)
+    ids = table.column("grasp_id").to_numpy(zero_copy_only=False)
+    summary: dict[str, Any] = {
+        "rows": table.num_rows,
+        "hands": {h: int(c) for h, c in zip(*np.unique(
+            table.column("hand").to_numpy(zero_copy_only=False), return_counts=True))},
+        "duplicate_ids": int(len(ids) - len(np.unique(ids))),
+        "contact_maps": 0,
+    }
+    if meta.get("contact_maps"):
+        cm = path.parent / meta["contact_maps"]
+        arrays, attrs = open_cmap_store(cm)
+        rows = arrays["row"][...]
+        if len(rows) and (rows.min() < 0 or rows.max() >= table.num_rows):
+            raise SchemaError(f"contact-map rows point outside the {table.num_rows} grasps",
+                              path=cm, fix="re-import the source with `somo-data import`")
+        if not np.array_equal(arrays["grasp_key"][...], ids_to_keys(ids[rows])):
+            raise SchemaError("contact-map grasp keys do not match the grasps' ids", path=cm,
+                              fix="re-import the source with `somo-data import`")
+        summary["contact_maps"] = int(len(rows))
+    return summary
+
+
+def open_cmap_store(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(arrays (zarr arrays, not loaded), attrs) of a contact-map sidecar, validated."""
+    import zarr
+
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError("contact-map store does not exist", path=path,
+                          fix="re-import the source with `somo-data import`")
+    try:
+        g = zarr.open_group(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store
+        raise SchemaError(f"not a Zarr store ({type(e).__name__})", path=path,
+                          fix="re-import the source with `somo-data import`") from None
+    arrays = {k: g[k] for k in g.array_keys()}
+    attrs = dict(g.attrs)
+    validate_group(arrays, attrs, CMAP_STORE, path=path)
+    return arrays, attrs
+
+
+def write_rejects(table: pa.Table, path: Path) -> None:
+    """Validate and atomically write a rejects table (:data:`REJECTS_SCHEMA`)."""
+    validate_table(table, REJECTS_SCHEMA, path=path)
+    reasons = table.column("reason").to_numpy(zero_copy_only=False)
+    bad = sorted(set(reasons.tolist()) - set(REJECT_REASONS))
+    if bad:
+        raise SchemaError(f"unknown reject reason(s) {bad}", path=path,
+                          fix=f"use one of {list(REJECT_REASONS)}")
+    table = table.cast(REJECTS_SCHEMA).replace_schema_metadata(
+        {META_KEY: json.dumps(REJECTS_META, sort_keys=True).encode()})
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def read_rejects(path: Path) -> pa.Table:
+    """Read and validate a rejects file."""
+    path = Path(path)
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise SchemaError(f"not a Parquet file ({str(e).splitlines()[0][:80]})", path=path,
+                          fix="run `somo-data import` again") from None
+    raw = (table.schema.metadata or {}).get(META_KEY)
+    if raw is None or json.loads(raw).get("schema") != REJECTS_META["schema"]:
+        raise SchemaError("not a somo-data rejects file", path=path,
+                          fix="point the command at a file written by `somo-data import`")
+    validate_table(table, REJECTS_SCHEMA, path=path)
+    return table

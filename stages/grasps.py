@@ -1,0 +1,1393 @@
+"""``somo-data import`` / ``export`` / ``grasps validate|stats``: CMap-era torch files in and out.
+
+Import reads a ``torch.save`` file of ``{'info': ..., 'metadata': [tuple, ...]}`` (GenDexGrasp
+CMapDataset, D(R,O) CMapDataset_filtered, MultiDex; ``pipeline/cmap_formats.py``) into one
+grasps Parquet (``schemas/grasps.py``), a rejects Parquet that lists every row not imported and
+why, and — for 4-tuple sources — the contact maps in ``<out stem>.cmap.zarr``. Export writes the
+torch layout back; import → export → import is bit-identical in q for every layout.
+
+Loading is as safe as ``torch.load(weights_only=True)`` and much faster for 10⁵ small tensors
+(torch's weights-only unpickler is pure Python: 27 s for 200k rows, measured): a restricted
+C unpickler accepts only plain containers, strings, numbers and CPU float tensors, and reads
+tensor bytes straight from the zip records (memory-mapped, vectorised gathers). Any file it does
+not understand is handed to ``torch.load(weights_only=True)`` unchanged, so the outcome (loaded,
+or refused as needing code) is exactly torch's.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import io
+import json
+import math
+import mmap
+import pickle
+import re
+import shutil
+import struct
+import time
+import warnings
+from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from importlib import metadata as importlib_metadata
+from operator import attrgetter, itemgetter
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import pyarrow as pa
+import torch
+import typer
+import zarr
+
+from pipeline.atomic import atomic_path
+from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
+                                   choose_layout, expected_lengths, export_info, export_rotation,
+                                   join_vectors, limit_excess, mimic_residuals, not_rotation,
+                                   rot6d_report, rotation_to_matrix, matrix_to_quat,
+                                   split_vectors)
+from pipeline.errors import InputError, ParamsError
+from pipeline.hands_store import StoredHand, open_hands_store, read_hand
+from pipeline.params import param, resolve_path
+from schemas.core import validate_group
+from schemas.grasps import (CMAP_STORE, GRASPS_SCHEMA, REJECT_REASONS, REJECTS_SCHEMA, SPLITS,
+                            check_rows, grasp_digests, list_column, open_cmap_store,
+                            read_grasps, validate_grasps, write_grasps, write_rejects)
+from stages.common import context, echo, reports_errors, user_path, warn
+
+app = typer.Typer(no_args_is_help=True, help="Imported grasp files: validate, stats.")
+
+CMAP_CHUNK = 1024        # contact maps per Zarr chunk (8 MB at 2048 points)
+CMAP_SHARD = 8192        # contact maps per shard file
+GATHER_VALUES = 1 << 22  # values per vectorised gather (bounds the index array: 32 MB)
+MIMIC_TOL = 1e-6         # rad / m: a mimic residual above this counts as a violation
+
+
+def importer_version() -> str:
+    try:
+        v = importlib_metadata.version("somo-data")
+    except importlib_metadata.PackageNotFoundError:
+        v = "unknown"
+    return f"somo-data {v} cmap-import/{IMPORTER_REVISION}"
+
+
+# =========================================================================== torch file reading
+
+
+@contextlib.contextmanager
+def no_gc() -> Iterator[None]:
+    """Pause the cyclic garbage collector: with 10⁵–10⁶ row objects alive, each automatic
+    collection walks all of them (measured: building 200k tuples 0.5 s → 0.03 s)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+class _NotFast(Exception):
+    """The fast reader does not handle this file; torch.load decides."""
+
+
+class _Ref:
+    """A tensor inside a torch zip file, not read: its storage's persistent id
+    ``('storage', dtype, key, location, numel)``, element offset, size and stride."""
+
+    __slots__ = ("storage", "offset", "size", "stride")
+
+    def __init__(self, storage: tuple, offset: int, size: tuple, stride: tuple) -> None:
+        self.storage, self.offset, self.size, self.stride = storage, offset, size, stride
+
+
+def _rebuild(storage: tuple, offset: int, size: tuple, stride: tuple, *rest: Any) -> _Ref:
+    return _Ref(storage, offset, size, stride)
+
+
+def _storage_id(pid: Any) -> Any:
+    if pid.__class__ is not tuple or len(pid) != 5 or pid[0] != "storage":
+        raise _NotFast("persistent id")
+    return pid
+
+
+_STORAGES = {"FloatStorage": np.dtype("<f4"), "DoubleStorage": np.dtype("<f8"),
+             "HalfStorage": np.dtype("<f2")}
+_F4 = np.dtype("<f4")
+
+
+class _FastUnpickler(pickle.Unpickler):
+    """The C unpickler restricted to plain containers and CPU float tensors: no code runs, and a
+    tensor costs two tiny Python calls (its data is located afterwards, column-wise)."""
+
+    def __init__(self, data: bytes) -> None:
+        super().__init__(io.BytesIO(data))
+        self.persistent_load = _storage_id
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "torch._utils" and name == "_rebuild_tensor_v2":
+            return _rebuild
+        if module == "collections" and name == "OrderedDict":
+            return dict
+        if module == "torch" and name in _STORAGES:
+            return _STORAGES[name]
+        raise _NotFast(f"{module}.{name}")
+
+
+@dataclass
+class TensorColumn:
+    """N elements of one tuple position, described by (N,) arrays.
+
+    ``ok`` marks usable tensors (float, data inside its record, contiguous or 1-D strided);
+    ``why`` says why the others are not. ``shape_code`` indexes ``shapes``, ``dtype_code``
+    indexes ``dtypes``. Fast path: ``byte`` (file offset of element 0) and ``estride`` (element
+    stride of 1-D tensors); fallback: ``items`` (torch tensors)."""
+
+    ok: np.ndarray
+    numel: np.ndarray
+    shape_code: np.ndarray
+    shapes: list[tuple[int, ...]]
+    dtype_code: np.ndarray
+    dtypes: list[np.dtype]
+    why: dict[int, str]
+    byte: np.ndarray | None = None
+    estride: np.ndarray | None = None
+    items: list | None = None
+
+    def exact(self) -> np.ndarray:
+        """(N,) stored as float32 (no cast needed)."""
+        f4 = np.array([d == _F4 for d in self.dtypes] + [False], bool)
+        return f4[self.dtype_code]
+
+
+def _codes(values: list, first: tuple = ()) -> tuple[np.ndarray, list]:
+    """Hashable values → (codes (N,), distinct values in first-seen order, after ``first``)."""
+    uniq = list(dict.fromkeys([*first, *dict.fromkeys(values)]))
+    lut = {v: i for i, v in enumerate(uniq)}
+    return np.fromiter(map(lut.__getitem__, values), np.int64, len(values)), uniq
+
+
+class TorchFile:
+    """A ``torch.save`` file opened for column-wise access to its tensors.
+
+    ``obj`` is the unpickled top-level object; its tensors are :class:`_Ref` (fast path) or
+    ``torch.Tensor`` (``torch.load(weights_only=True)`` fallback). :meth:`column` describes a
+    list of tensor elements, :meth:`gather` reads many of them into one (n, width) array.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._mm: mmap.mmap | None = None
+        self._reader: Any = None
+        self._zip: ZipIndex | None | bool = None
+        self._views: dict[np.dtype, np.ndarray] = {}
+        try:
+            self.obj, self.fast = self._load_fast(), True
+        except (_NotFast, RuntimeError, pickle.UnpicklingError, ValueError, EOFError,
+                OSError, IndexError, TypeError, AttributeError):
+            self.close()
+            self.obj, self.fast = self._load_torch(), False
+
+    def _load_fast(self) -> Any:
+        reader = torch._C.PyTorchFileReader(str(self.path))
+        if reader.has_record("byteorder") and reader.get_record("byteorder") != b"little":
+            raise _NotFast("big-endian")
+        with no_gc():
+            obj = _FastUnpickler(reader.get_record("data.pkl")).load()
+        with open(self.path, "rb") as f:
+            self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        self._reader = reader
+        return obj
+
+    def _load_torch(self) -> Any:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return torch.load(self.path, weights_only=True, map_location="cpu")
+        except pickle.UnpicklingError as e:
+            msg = str(e)
+            if "Unsupported global" in msg or "GLOBAL" in msg:
+                m = re.search(r"GLOBAL ([\w.]+)", msg)
+                what = f" ({m.group(1)})" if m else ""
+                raise InputError(f"is not a plain torch file: loading it needs code{what}",
+                                 path=self.path,
+                                 fix="re-save it with plain containers (dict, list, tuple, str, "
+                                     "float tensors), e.g. torch.save({'info': ..., 'metadata': "
+                                     "[...]}, path)") from None
+            raise InputError("is not a torch file (torch.load cannot read it)", path=self.path,
+                             fix="pass a file written by torch.save") from None
+        except Exception as e:  # torch raises many types for a non-torch file
+            raise InputError(f"is not a torch file ({type(e).__name__})", path=self.path,
+                             fix="pass a file written by torch.save") from None
+
+    # ---- describing tensors ------------------------------------------------------------------
+
+    @staticmethod
+    def is_tensor(x: Any) -> bool:
+        return type(x) is _Ref or isinstance(x, torch.Tensor)
+
+    def column(self, col: list) -> TensorColumn:
+        """Describe N elements (tensors, or anything else → not ok) without reading data."""
+        n = len(col)
+        ok = np.zeros(n, bool)
+        numel = np.full(n, -1, np.int64)
+        shape_code = np.full(n, -1, np.int64)
+        dtype_code = np.full(n, -1, np.int64)
+        why: dict[int, str] = {}
+        if not self.fast:
+            return self._column_torch(col, ok, numel, shape_code, dtype_code, why)
+        types = set(map(type, col))
+        if types == {_Ref}:
+            idx, refs = np.arange(n), col
+        else:
+            mask = np.fromiter((type(x) is _Ref for x in col), bool, n)
+            idx = np.flatnonzero(mask)
+            refs = [col[i] for i in idx.tolist()]
+            for i in np.flatnonzero(~mask).tolist():
+                why[i] = "not a tensor"
+        byte = np.zeros(n, np.int64)
+        estride = np.ones(n, np.int64)
+        if not len(refs):
+            return TensorColumn(ok, numel, shape_code, [], dtype_code, [], why, byte, estride)
+        sizes = list(map(attrgetter("size"), refs))
+        lay_code, layouts = _codes(list(zip(sizes, map(attrgetter("stride"), refs))))
+        shp_code, shapes = _codes(sizes)
+        storages = list(map(attrgetter("storage"), refs))
+        dt_code, dtypes = _codes(list(map(itemgetter(1), storages)))
+        if not all(isinstance(d, np.dtype) for d in dtypes):
+            raise InputError("a tensor's storage type is not a float storage", path=self.path,
+                             fix="re-save the file with float32 tensors")
+        rec_off, rec_size = self._records(list(map(itemgetter(2), storages)))
+        st_numel = np.fromiter(map(itemgetter(4), storages), np.int64, len(refs))
+        offset = np.fromiter(map(attrgetter("offset"), refs), np.int64, len(refs))
+        itemsize = np.array([d.itemsize for d in dtypes], np.int64)[dt_code]
+        # per layout: numel, element stride (1-D) or contiguity, extent in elements
+        lay = np.array([_layout_info(s, st) for s, st in layouts], np.int64).reshape(-1, 3)
+        l_numel, l_estride, l_extent = lay[lay_code].T
+        inside = ((offset >= 0) & (offset + l_extent <= st_numel)
+                  & (st_numel * itemsize <= rec_size))
+        usable = inside & (l_estride > 0)
+        ok[idx] = usable
+        numel[idx] = l_numel
+        shape_code[idx] = shp_code
+        dtype_code[idx] = dt_code
+        byte[idx] = rec_off + offset * itemsize
+        estride[idx] = np.maximum(l_estride, 1)
+        for k in np.flatnonzero(~usable).tolist():
+            why[int(idx[k])] = ("tensor data lies outside its record" if not inside[k] else
+                                "a non-contiguous tensor of more than one dimension")
+        return TensorColumn(ok, numel, shape_code, shapes, dtype_code, dtypes, why, byte, estride)
+
+    def _records(self, keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(data offsets, sizes) of storage records ``keys``."""
+        if self._zip is None:
+            assert self._mm is not None
+            self._zip = zip_index(self._mm) or False
+        if self._zip and keys:
+            z = self._zip
+            try:
+                k = np.fromiter(map(int, keys), np.int64, len(keys))
+            except ValueError:
+                k = None
+            if k is not None and k.min() >= 0 and k.max() < len(z.lut) and (z.lut[k] >= 0).all():
+                r = z.lut[k]
+                return z.data[r], z.size[r]
+        got = [(self._reader.get_record_offset(f"data/{k}"),
+                self._reader.get_record_size(f"data/{k}")) for k in keys]
+        a = np.array(got, np.int64).reshape(-1, 2)
+        return a[:, 0], a[:, 1]
+
+    @staticmethod
+    def _column_torch(col: list, ok: np.ndarray, numel: np.ndarray, shape_code: np.ndarray,
+                      dtype_code: np.ndarray, why: dict[int, str]) -> TensorColumn:
+        shapes: dict = {}
+        dtypes: dict = {}
+        for i, x in enumerate(col):
+            if not isinstance(x, torch.Tensor):
+                why[i] = "not a tensor"
+                continue
+            if not x.is_floating_point() or x.dtype == torch.bfloat16:
+                why[i] = f"a {str(x.dtype).removeprefix('torch.')} tensor, not float"
+                continue
+            ok[i] = True
+            numel[i] = x.numel()
+            shape_code[i] = shapes.setdefault(tuple(x.shape), len(shapes))
+            dtype_code[i] = dtypes.setdefault(np.dtype(str(x.dtype).removeprefix("torch.")),
+                                              len(dtypes))
+        return TensorColumn(ok, numel, shape_code, list(shapes), dtype_code, list(dtypes), why,
+                            items=col)
+
+    # ---- reading data ------------------------------------------------------------------------
+
+    def _view(self, dtype: np.dtype) -> np.ndarray:
+        v = self._views.get(dtype)
+        if v is None:
+            assert self._mm is not None
+            v = self._views[dtype] = np.frombuffer(self._mm, dtype=dtype,
+                                                   count=len(self._mm) // dtype.itemsize)
+        return v
+
+    def gather(self, col: TensorColumn, idx: np.ndarray, width: int) -> np.ndarray:
+        """Elements ``idx`` of ``col`` (all ``width`` values, one dtype) → (n, width) array.
+
+        Fast path: rows at a constant file stride are copied through one strided view; other
+        wide rows by slices, narrow rows by one vectorised fancy index per chunk. File pages are
+        released after each chunk, so the resident set does not grow with the file."""
+        n = len(idx)
+        if n == 0:
+            return np.zeros((0, width), np.float32)
+        if not self.fast:
+            assert col.items is not None
+            return torch.stack([col.items[i].reshape(-1) for i in idx.tolist()]).numpy()
+        dtype = col.dtypes[int(col.dtype_code[idx[0]])]
+        assert self._mm is not None and col.byte is not None and col.estride is not None
+        start, es = col.byte[idx], col.estride[idx]
+        out = np.empty((n, width), dtype=dtype)
+        isz = dtype.itemsize
+        if (start % isz).any():  # unaligned records (not written by torch.save): bytes
+            raw = np.frombuffer(self._mm, np.uint8)
+            cols = (np.arange(width)[None, :] * es[:, None] * isz)[..., None] + np.arange(isz)
+            for a in range(0, n, max(1, GATHER_VALUES // (width * isz))):
+                b = min(n, a + max(1, GATHER_VALUES // (width * isz)))
+                out.view(np.uint8).reshape(n, width * isz)[a:b] = \
+                    raw[start[a:b, None, None] + cols[a:b]].reshape(b - a, -1)
+            return out
+        view = self._view(dtype)
+        first = start // isz
+        step = max(1, GATHER_VALUES // max(width, 1))
+        contiguous = bool((es == 1).all())
+        for a in range(0, n, step):
+            b = min(n, a + step)
+            f = first[a:b]
+            d = np.diff(f)
+            if contiguous and width >= 64 and len(d) and (d == d[0]).all() and d[0] >= width:
+                out[a:b] = np.lib.stride_tricks.as_strided(
+                    view[f[0]:], shape=(b - a, width), strides=(int(d[0]) * isz, isz))
+            elif contiguous and width >= 64:
+                for k, s in enumerate(f.tolist(), start=a):
+                    out[k] = view[s:s + width]
+            else:
+                out[a:b] = view[f[:, None] + np.arange(width)[None, :] * es[a:b, None]]
+            self.release()
+        return out
+
+    def gather_f32(self, col: TensorColumn, idx: np.ndarray, width: int, *,
+                   free: bool = False) -> tuple[np.ndarray, int]:
+        """:meth:`gather` for mixed dtypes → ((n, width) float32, rows that were cast).
+
+        ``free``: drop the fallback's torch tensors once read (bounds memory)."""
+        codes = col.dtype_code[idx]
+        if (codes == codes[0]).all() if len(codes) else True:
+            out = self.gather(col, idx, width)
+            cast = 0 if out.dtype == _F4 else len(idx)
+            out = out.astype(np.float32, copy=False)
+        else:
+            out = np.empty((len(idx), width), np.float32)
+            cast = 0
+            for c in np.unique(codes).tolist():
+                m = codes == c
+                out[m] = self.gather(col, idx[m], width)
+                cast += 0 if col.dtypes[c] == _F4 else int(m.sum())
+        if free and col.items is not None:
+            for i in idx.tolist():
+                col.items[i] = None
+        return out, cast
+
+    def release(self) -> None:
+        """Drop the file pages this process touched (they stay in the page cache)."""
+        if self._mm is not None and hasattr(mmap, "MADV_DONTNEED"):
+            self._mm.madvise(mmap.MADV_DONTNEED)
+
+    def close(self) -> None:
+        self._views.clear()
+        self._reader = None
+        if self._mm is not None:
+            try:
+                self._mm.close()
+            except BufferError:  # a gathered view still refers to it; freed with it
+                pass
+            self._mm = None
+
+
+def _u16(b: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    return b[pos].astype(np.int64) | (b[pos + 1].astype(np.int64) << 8)
+
+
+def _u32(b: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    return _u16(b, pos) | (_u16(b, pos + 2) << 16)
+
+
+def _strings(b: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[str]:
+    """Byte ranges of ``b`` → strings, gathered in one vectorised copy ("\n"-joined, split)."""
+    if not len(start):
+        return []
+    ends = np.cumsum(length + 1)
+    out = np.full(int(ends[-1]), ord("\n"), np.uint8)
+    begin = np.repeat(ends - length - 1, length)
+    dst = begin + np.arange(int(length.sum())) - np.repeat(
+        np.concatenate([[0], np.cumsum(length)[:-1]]), length)
+    out[dst] = b[np.repeat(start, length) + (dst - begin)]
+    return bytes(out[:-1]).decode("utf-8", "replace").split("\n")
+
+
+@dataclass(frozen=True)
+class ZipIndex:
+    """The records of a torch zip file: ``data/<int>`` storage records by integer key."""
+
+    lut: np.ndarray       # (max key + 1,) record number of storage key k, -1 if none
+    data: np.ndarray      # (R,) file offset of each record's data
+    size: np.ndarray      # (R,) bytes
+
+
+def zip_index(mm: mmap.mmap) -> ZipIndex | None:
+    """Parse a zip's central directory vectorised (a torch file holds one record per tensor
+    storage: 10⁵–10⁶ of them; asking the zip reader per record costs seconds).
+
+    Returns None for anything but plain stored (uncompressed) entries below 4 GiB, storage
+    records not named ``<archive>/data/<int>``, or a directory that does not chain up exactly;
+    callers then ask the zip reader per record."""
+    buf = np.frombuffer(mm, np.uint8)
+    e = mm.rfind(b"PK\x05\x06", max(0, len(mm) - 65536 - 22))
+    if e < 0:
+        return None
+    _, _, _, _, total, cd_size, cd_off, _ = struct.unpack_from("<IHHHHIIH", mm, e)
+    if total == 0xFFFF or cd_off == 0xFFFFFFFF or cd_size == 0xFFFFFFFF:  # zip64 end record
+        loc = e - 20
+        if loc < 0 or mm[loc:loc + 4] != b"PK\x06\x07":
+            return None
+        (z64,) = struct.unpack_from("<Q", mm, loc + 8)
+        if mm[z64:z64 + 4] != b"PK\x06\x06":
+            return None
+        total, cd_size, cd_off = struct.unpack_from("<QQQ", mm, z64 + 32)
+    cd = buf[cd_off:cd_off + cd_size]
+    if len(cd) < 46:
+        return None
+    p = np.flatnonzero((cd[:-3] == 0x50) & (cd[1:-2] == 0x4B) & (cd[2:-1] == 1) & (cd[3:] == 2))
+    p = p[p + 46 <= len(cd)]
+    name_len = _u16(cd, p + 28)
+    nxt = p + 46 + name_len + _u16(cd, p + 30) + _u16(cd, p + 32)
+    if (len(p) != total or not len(p) or p[0] != 0 or nxt[-1] != len(cd)
+            or not (nxt[:-1] == p[1:]).all()):
+        return None  # a signature inside a name or extra field: not the plain layout
+    method, size, local = _u16(cd, p + 10), _u32(cd, p + 20), _u32(cd, p + 42)
+    if method.any() or (size == 0xFFFFFFFF).any() or (local == 0xFFFFFFFF).any():
+        return None
+    data = local + 30 + _u16(buf, local + 26) + _u16(buf, local + 28)
+    # storage records: "<archive>/data/<int>"; the archive folder is the first name's
+    start = p + 46
+    first = bytes(cd[start[0]:start[0] + name_len[0]])
+    if b"/" not in first:
+        return None
+    tag = np.frombuffer(first[:first.index(b"/") + 1] + b"data/", np.uint8)
+    ok = name_len > len(tag)
+    ok[ok] = (cd[start[ok, None] + np.arange(len(tag))] == tag).all(axis=1)
+    rec = np.flatnonzero(ok)
+    # decimal keys straight from the bytes: (R, width) digit matrix, right-aligned
+    n_dig = name_len[rec] - len(tag)
+    width = int(n_dig.max(initial=1))
+    if width > 15:
+        return None
+    col = np.arange(width) - (width - n_dig)[:, None]          # digit index, < 0 = padding
+    dig = cd[start[rec, None] + len(tag) + np.maximum(col, 0)].astype(np.int64) - ord("0")
+    if ((col >= 0) & ((dig < 0) | (dig > 9))).any():
+        return None
+    keys = (np.where(col >= 0, dig, 0) * 10 ** np.arange(width - 1, -1, -1)).sum(axis=1)
+    lut = np.full(int(keys.max(initial=-1)) + 1, -1, np.int64)
+    lut[keys] = rec
+    return ZipIndex(lut, data, size)
+
+
+def _layout_info(size: tuple, stride: tuple) -> tuple[int, int, int]:
+    """(numel, element stride if usable else 0, extent in elements) of a tensor layout:
+    1-D tensors may be strided; others must be contiguous (stride 1 for size-1 dims aside)."""
+    numel = math.prod(size)
+    if numel == 0:
+        return 0, 1, 0
+    if len(size) == 1:
+        return numel, stride[0] if stride[0] > 0 else 0, (size[0] - 1) * max(stride[0], 0) + 1
+    expect, s = [], 1
+    for d in reversed(size):
+        expect.append(s)
+        s *= d
+    contiguous = all(d == 1 or a == b for d, a, b in zip(size, stride, reversed(expect)))
+    return numel, 1 if contiguous else 0, numel
+
+
+def _plain(x: Any, depth: int = 0) -> Any:
+    """A JSON-able copy of a source ``info`` value (tensors summarised)."""
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x if not (isinstance(x, float) and not math.isfinite(x)) else str(x)
+    if isinstance(x, dict) and depth < 6:
+        return {str(k): _plain(v, depth + 1) for k, v in x.items()}
+    if isinstance(x, (list, tuple)) and depth < 6:
+        return [_plain(v, depth + 1) for v in x]
+    if type(x) is _Ref:
+        return f"<tensor {list(x.size)}>"
+    if isinstance(x, torch.Tensor):
+        return f"<tensor {list(x.shape)} {x.dtype}>"
+    return repr(x)[:200]
+
+
+# =========================================================================== unpacking
+
+
+_MALFORMED, _UNKNOWN, _LENGTH, _NONFINITE, _LIMITS, _ROTATION = (
+    REJECT_REASONS.index(r) + 1 for r in ("malformed_row", "unknown_robot", "wrong_length",
+                                          "non_finite", "out_of_limits", "bad_rotation"))
+
+
+@dataclass
+class Rows:
+    """The ``metadata`` tuples of a file, unpacked into (N,) arrays and tensor columns.
+
+    Malformed rows have ``q_len = -1`` and a ``detail``; ``robot``/``obj`` codes index
+    ``robots``/``objects`` (code 0 = ``""``, for rows without a readable name)."""
+
+    n: int
+    arity: np.ndarray            # (N,) int64
+    robot: np.ndarray            # (N,) int64 codes into robots
+    obj: np.ndarray              # (N,) int64 codes into objects
+    q_len: np.ndarray            # (N,) int64 q numel, -1 where malformed
+    robots: list[str]
+    objects: list[str]
+    q: TensorColumn
+    cmap: TensorColumn | None    # 4-tuple rows' contact maps
+    cmap_shape: tuple[int, ...] | None
+    detail: dict[int, str]       # malformed rows → why
+
+
+def _names(col: list, n: int) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """A column of names → (codes with 0 = not a str, names with names[0] = "", (N,) is-str)."""
+    is_str = np.fromiter((type(x) is str for x in col), bool, n) \
+        if set(map(type, col)) != {str} else np.ones(n, bool)
+    vals = col if is_str.all() else [x if type(x) is str else "" for x in col]
+    codes, names = _codes(vals, first=("",))
+    return codes, names, is_str
+
+
+def unpack_rows(tf: TorchFile, rows: list | tuple) -> Rows:
+    """Check and unpack every ``metadata`` tuple.
+
+    A row is ``(q, object, robot)`` or ``(cmap, q, object, robot)`` with q a 1-D float tensor,
+    names ``str`` and cmap a float tensor whose shape is the same in every row. A file whose
+    rows are all tuples of one arity is split column-wise in C (``zip``); only mixed files take
+    a per-row loop."""
+    n = len(rows)
+    detail: dict[int, str] = {}
+    kinds = set(map(type, rows))
+    arities = set(map(len, rows)) if kinds <= {tuple, list} else set()
+    if n and kinds <= {tuple, list} and len(arities) == 1 and arities <= {3, 4}:
+        k = arities.pop()
+        cols = [list(map(itemgetter(j), rows)) for j in range(k)]
+        arity = np.full(n, k, np.int64)
+        cm_col = cols[0] if k == 4 else None
+        q_col, o_col, r_col = cols[k - 3:]
+    else:
+        arity = np.zeros(n, np.int64)
+        q_col, o_col, r_col = [None] * n, [None] * n, [None] * n
+        cm_col = [None] * n
+        for i, row in enumerate(rows):
+            if type(row) is not tuple and type(row) is not list:
+                detail[i] = f"a {type(row).__name__}, not a tuple"
+                continue
+            arity[i] = len(row)
+            if len(row) == 3:
+                q_col[i], o_col[i], r_col[i] = row
+            elif len(row) == 4:
+                cm_col[i], q_col[i], o_col[i], r_col[i] = row
+            else:
+                detail[i] = (f"a {len(row)}-tuple; rows are (q, object, robot) or "
+                             "(cmap, q, object, robot)")
+        if not (arity == 4).any():
+            cm_col = None
+    robot, robots, r_ok = _names(r_col, n)
+    obj, objects, o_ok = _names(o_col, n)
+    for i in np.flatnonzero(~(r_ok & o_ok)).tolist():
+        detail.setdefault(i, "object and robot names must be strings")
+    q = tf.column(q_col)
+    ndim1 = np.array([len(s) == 1 for s in q.shapes] + [False], bool)[q.shape_code]
+    for i in np.flatnonzero(q.ok & ~ndim1).tolist():
+        detail.setdefault(i, f"q has shape {list(q.shapes[q.shape_code[i]])}; expected a 1-D "
+                             "float tensor")
+    for i, w in q.why.items():
+        detail.setdefault(i, f"q: {w}")
+    cmap, cmap_shape = None, None
+    if cm_col is not None:
+        cmap = tf.column(cm_col)
+        four = arity == 4
+        for i, w in cmap.why.items():
+            if four[i]:
+                detail.setdefault(i, f"contact map: {w}")
+        good = four & cmap.ok
+        if good.any():
+            counts = np.bincount(cmap.shape_code[good])
+            modal = int(counts.argmax())
+            cmap_shape = cmap.shapes[modal]
+            for i in np.flatnonzero(good & (cmap.shape_code != modal)).tolist():
+                detail.setdefault(i, f"contact map of shape {list(cmap.shapes[cmap.shape_code[i]])}"
+                                     f"; the file's maps are {list(cmap_shape)}")
+    q_len = np.where(q.ok & ndim1, q.numel, -1)
+    if detail:
+        q_len[list(detail)] = -1
+    return Rows(n, arity, robot, obj, q_len, robots, objects, q, cmap, cmap_shape, detail)
+
+
+# =========================================================================== import
+
+
+@dataclass
+class HandStats:
+    """What the importer measured on one hand's imported rows (printed, never acted on)."""
+
+    rows: int = 0
+    near_limit_values: int = 0          # outside the limits but within the tolerance
+    near_limit_rows: int = 0
+    near_limit_max: float = 0.0         # rad or m
+    # mimic joint → [max residual, sum of residuals, rows seen, rows above MIMIC_TOL]
+    mimic: dict[str, list] = field(default_factory=dict)
+
+
+@dataclass
+class ImportReport:
+    source: str
+    layout: Layout
+    rows: int
+    imported: int
+    rejected: Counter
+    robots: dict[str, tuple[str | None, int, int]]   # robot → (hand, rows, imported)
+    hands: dict[str, HandStats]
+    splits: Counter
+    unassigned_objects: list[str]
+    rot6d_off: tuple[int, float, float]              # rows > 1e-4 off, max norm err, max |cos|
+    cast_rows: int                                   # q stored in another float type
+    contact_maps: int
+    out: Path
+    rejects: Path
+    cmap_path: Path | None
+    seconds: float
+    fast_reader: bool
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return path.resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return path.resolve().as_posix()
+
+
+def read_split(path: Path) -> dict[str, str]:
+    """``{"train": [...], "validate": [...]}`` → object → split (InputError when malformed)."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError("split file does not exist", path=path,
+                         fix="pass --split FILE.json or set grasps.split in params.yaml") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno,
+                         fix="fix the JSON syntax") from None
+    allowed = [s for s in SPLITS if s != "unassigned"]
+    if not isinstance(data, dict) or not set(data) <= set(allowed) or not all(
+            isinstance(v, list) and all(isinstance(o, str) for o in v) for v in data.values()):
+        raise InputError(f"must be an object with lists of object names under {allowed}",
+                         path=path, fix='write {"train": ["ycb+pear", ...], "validate": [...]}')
+    out: dict[str, str] = {}
+    for split, names in data.items():
+        for o in names:
+            if out.setdefault(o, split) != split:
+                raise InputError(f"object {o!r} is in both {out[o]!r} and {split!r}", path=path,
+                                 fix="list every object in one split only")
+    return out
+
+
+def parse_pairs(entries: list[str] | None, what: str) -> dict[str, str]:
+    """``["A=B", ...]`` → ``{A: B}``."""
+    out: dict[str, str] = {}
+    for e in entries or []:
+        a, sep, b = e.partition("=")
+        if not sep or not a.strip() or not b.strip():
+            raise ParamsError(f"--hand-map {e!r} is not {what}",
+                              fix=f"write --hand-map {what}, e.g. allegro=cmap_allegro")
+        out[a.strip()] = b.strip()
+    return out
+
+
+def import_file(path: Path, *, hands_store: Path, hand_map: dict[str, str], forced: str | None,
+                tolerance: float, split: dict[str, str] | None, out: Path, rejects: Path,
+                project_root: Path) -> ImportReport:
+    """Import one torch file (see module docstring); writes ``out``, ``rejects`` and, for
+    4-tuple sources, ``<out stem>.cmap.zarr`` (a stale one is removed otherwise)."""
+    t0 = time.perf_counter()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("source file does not exist", path=path, fix="pass --source FILE.pt")
+    store_names = open_hands_store(hands_store)
+    for robot_name, h in hand_map.items():
+        if h not in store_names:
+            raise InputError(f"--hand-map {robot_name}={h}: hand {h!r} is not in the hands "
+                             f"store (it has {store_names})", path=hands_store,
+                             fix="map the robot to a hand of the store, or add the hand folder "
+                                 "and run `somo-data hands build`")
+    with no_gc():
+        return _import_file(path, hands_store=hands_store, store_names=store_names,
+                            hand_map=hand_map, forced=forced, tolerance=tolerance, split=split,
+                            out=out, rejects=rejects, project_root=project_root, t0=t0)
+
+
+def _import_file(path: Path, *, hands_store: Path, store_names: list[str],
+                 hand_map: dict[str, str], forced: str | None, tolerance: float,
+                 split: dict[str, str] | None, out: Path, rejects: Path, project_root: Path,
+                 t0: float) -> ImportReport:
+    tf = TorchFile(path)
+    try:
+        top = tf.obj
+        if not isinstance(top, dict) or "metadata" not in top:
+            kind = "a dict without 'metadata'" if isinstance(top, dict) else type(top).__name__
+            raise InputError(f"holds {kind}; a CMap-style file is {{'info': ..., 'metadata': "
+                             "[tuples]}", path=path,
+                             fix="pass a CMapDataset / CMapDataset_filtered / MultiDex .pt file")
+        rows_obj = top.pop("metadata")
+        if not isinstance(rows_obj, (list, tuple)):
+            raise InputError(f"'metadata' is a {type(rows_obj).__name__}, not a list of tuples",
+                             path=path, fix="pass a CMapDataset / MultiDex .pt file")
+        info = top.get("info")
+        rows = unpack_rows(tf, rows_obj)
+        del rows_obj, top
+        return _import_rows(tf, rows, info, path=path, hands_store=hands_store,
+                            store_names=store_names, hand_map=hand_map, forced=forced,
+                            tolerance=tolerance, split=split, out=out, rejects=rejects,
+                            project_root=project_root, t0=t0)
+    finally:
+        tf.close()
+
+
+def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_store: Path,
+                 store_names: list[str], hand_map: dict[str, str], forced: str | None,
+                 tolerance: float, split: dict[str, str] | None, out: Path, rejects: Path,
+                 project_root: Path, t0: float) -> ImportReport:
+    n = rows.n
+    source = _rel(path, project_root)
+    if n == 0:
+        raise InputError("'metadata' is empty: no grasp to import", path=path,
+                         fix="pass a file with grasps")
+    reason = np.zeros(n, np.int8)
+    detail: dict[int, str] = dict(rows.detail)
+    reason[list(rows.detail)] = _MALFORMED
+
+    # ---- robot → hand ------------------------------------------------------------------------
+    robot_hand: list[str | None] = []
+    for r in rows.robots:
+        h = hand_map.get(r, r)
+        robot_hand.append(h if h in store_names and r != "" else None)
+    hands: dict[str, StoredHand] = {h: read_hand(hands_store, h)
+                                    for h in sorted({h for h in robot_hand if h})}
+    J = np.array([len(hands[h].attrs["joint_names"]) if h else -1 for h in robot_hand],
+                 dtype=np.int64)
+    unknown = (reason == 0) & (J[rows.robot] < 0)
+    reason[unknown] = _UNKNOWN
+    unknown_names = Counter(rows.robots[c] for c in rows.robot[unknown].tolist())
+    for i in np.flatnonzero(unknown).tolist():
+        detail[i] = f"robot {rows.robots[rows.robot[i]]!r} has no hand"
+    live = reason == 0
+    if not live.any():
+        if unknown_names:
+            names = ", ".join(repr(r) for r, _ in unknown_names.most_common(5))
+            raise InputError(f"robot(s) {names} have no hand in the hands store (it has "
+                             f"{store_names})", path=path,
+                             fix="pass --hand-map ROBOT=HAND (or set grasps.hand_map), or add "
+                                 "the hand folder and run `somo-data hands build`")
+        first = min(rows.detail)
+        raise InputError(f"no row is a (q, object, robot) or (cmap, q, object, robot) tuple "
+                         f"(row {first}: {rows.detail[first]})", path=path,
+                         fix="pass a CMapDataset / CMapDataset_filtered / MultiDex .pt file")
+
+    # ---- layout --------------------------------------------------------------------------------
+    n_joints = np.where(live, J[rows.robot], -1)
+    layout, fits = choose_layout(rows.arity, rows.q_len, n_joints, forced, path=path)
+    if layout is None or not (fits & live).any():
+        seen = []
+        for c in np.unique(rows.robot[live]).tolist():
+            lens = sorted(set(rows.q_len[live & (rows.robot == c)].tolist()))
+            seen.append(f"robot {rows.robots[c]!r} (hand {robot_hand[c]}, {J[c]} joints) has "
+                        f"q of length {lens[:4]}, expected "
+                        + (str(LAYOUTS[forced].length(int(J[c]))) + f" for {forced}"
+                           if forced else expected_lengths(int(J[c]))))
+        raise InputError("no row has a q length that fits its hand: " + "; ".join(seen[:3]),
+                         path=path, fix="attach the hand the data was made with (--hand-map "
+                                        "ROBOT=HAND) or pass the right --format")
+    bad_len = live & ~fits
+    for i in np.flatnonzero(bad_len).tolist():
+        c = int(rows.robot[i])
+        if rows.arity[i] != layout.arity:
+            reason[i] = _MALFORMED
+            detail[i] = (f"a {rows.arity[i]}-tuple in a {layout.name} file "
+                         f"({layout.arity}-tuples)")
+        else:
+            reason[i] = _LENGTH
+            detail[i] = (f"q has {rows.q_len[i]} values; robot {rows.robots[c]!r} (hand "
+                         f"{robot_hand[c]}) needs {layout.length(int(J[c]))} in a "
+                         f"{layout.name} file")
+    live &= fits
+
+    # ---- per robot: gather, check, convert ---------------------------------------------------
+    groups: list[dict[str, Any]] = []
+    hand_stats: dict[str, HandStats] = {h: HandStats() for h in hands}
+    rot_off = [0, 0.0, 0.0]
+    cast_rows = 0
+    for c in np.unique(rows.robot[live]).tolist():
+        hname = robot_hand[c]
+        assert hname is not None
+        sh = hands[hname]
+        names = list(sh.attrs["joint_names"])
+        width = layout.length(len(names))
+        idx = np.flatnonzero(live & (rows.robot == c))
+        # float64/float16 sources are cast (reported: their round trip is not bit-exact)
+        qfull, cast = tf.gather_f32(rows.q, idx, width, free=True)
+        cast_rows += cast
+        g = _check_group(qfull, idx, layout, sh, names, tolerance, reason, detail,
+                         hand_stats[hname], rot_off)
+        if g is not None:
+            g["hand"] = hname
+            groups.append(g)
+
+    # ---- ids, order ------------------------------------------------------------------------------
+    ok_idx = np.concatenate([g["idx"] for g in groups]) if groups else np.zeros(0, np.int64)
+    order = np.argsort(ok_idx, kind="stable")
+    sel = ok_idx[order]                                  # source indices, ascending
+    M0 = len(sel)
+    pos = np.empty(M0, np.int64)
+    pos[order] = np.arange(M0)                           # group row → table row
+    t = np.empty((M0, 3), np.float32)
+    quat = np.empty((M0, 4), np.float32)
+    rot = np.empty((M0, layout.rot_len), np.float32)
+    hand_names = list(hands)
+    hand_code = np.empty(M0, np.int64)
+    lens = np.empty(M0, np.int64)
+    start = 0
+    for g in groups:
+        p = pos[start:start + len(g["idx"])]
+        start += len(g["idx"])
+        t[p], quat[p], rot[p] = g["t"], g["quat"], g["rot"]
+        hand_code[p] = hand_names.index(g["hand"])
+        lens[p] = g["joints"].shape[1]
+    offsets = np.concatenate([[0], np.cumsum(lens)])
+    qv = np.empty(int(offsets[-1]), np.float32)
+    start = 0
+    for g in groups:
+        p = pos[start:start + len(g["idx"])]
+        start += len(g["idx"])
+        qv[offsets[p][:, None] + np.arange(g["joints"].shape[1])] = g["joints"]
+    del groups
+    obj_code = rows.obj[sel]
+    ids, keys = grasp_digests(np.array(hand_names, dtype=object)[hand_code],
+                              np.array(rows.objects, dtype=object)[obj_code], t, quat, qv,
+                              offsets)
+    # split of every object name: codes into SPLITS
+    split_of_obj = np.array([SPLITS.index(split.get(o, "unassigned") if split else "unassigned")
+                             for o in rows.objects], np.int64)
+
+    # ---- contact maps (streamed) and files ---------------------------------------------------
+    out_dir = out.parent
+    cmap_path = out_dir / f"{out.name.removesuffix('.parquet')}.cmap.zarr"
+
+    def write(keep: np.ndarray, contact_maps: str | None) -> None:
+        _write_tables(rows=rows, reason=reason, detail=detail, sel=sel, keep=keep, ids=ids,
+                      hand_code=hand_code, hand_names=hand_names, obj_code=obj_code,
+                      split_code=split_of_obj[obj_code], t=t, quat=quat, rot=rot, qv=qv,
+                      offsets=offsets, layout=layout, hands=hands, source=source,
+                      out=out, rejects=rejects, contact_maps=contact_maps, info=info)
+
+    keep = np.ones(M0, bool)
+    n_maps = 0
+    if layout.has_contact_map and M0:
+        # the sidecar is published right after the Parquet that names it (both atomic)
+        with atomic_path(cmap_path) as tmp:
+            keep = _stream_contact_maps(tf, rows, sel, keys, tmp, out.name, reason, detail)
+            n_maps = int(keep.sum())
+            write(keep, cmap_path.name if n_maps else None)
+    else:
+        write(keep, None)
+    if not n_maps:
+        if cmap_path.exists():  # outputs are rewritten completely: no stale sidecar
+            shutil.rmtree(cmap_path)
+        cmap_path = None  # type: ignore[assignment]
+
+    imported = int(keep.sum())
+    splits = Counter()
+    unassigned: list[str] = []
+    if imported:
+        sc = split_of_obj[obj_code[keep]]
+        splits = Counter({SPLITS[i]: int(c) for i, c in enumerate(np.bincount(sc, minlength=3))})
+        if split is not None:
+            gone = np.unique(obj_code[keep][sc == SPLITS.index("unassigned")])
+            unassigned = sorted(rows.objects[i] for i in gone.tolist())
+    rej = Counter(REJECT_REASONS[r - 1] for r in reason[reason > 0].tolist())
+    robots_report = {}
+    for c, r in enumerate(rows.robots):
+        m = rows.robot == c
+        if r == "" and not m.any():
+            continue
+        robots_report[r] = (robot_hand[c], int(m.sum()), 0)
+    kept_src = sel[keep]
+    for c, cnt in zip(*np.unique(rows.robot[kept_src], return_counts=True)):
+        r = rows.robots[int(c)]
+        robots_report[r] = (robots_report[r][0], robots_report[r][1], int(cnt))
+    per_hand = np.bincount(hand_code[keep], minlength=len(hand_names))
+    for h, st in hand_stats.items():
+        st.rows = int(per_hand[hand_names.index(h)])
+    return ImportReport(source, layout, n, imported, rej, robots_report, hand_stats, splits,
+                        unassigned, (int(rot_off[0]), float(rot_off[1]), float(rot_off[2])),
+                        cast_rows, n_maps, out, rejects, cmap_path,
+                        time.perf_counter() - t0, tf.fast)
+
+
+def _check_group(qfull: np.ndarray, idx: np.ndarray, layout: Layout, sh: StoredHand,
+                 names: list[str], tolerance: float, reason: np.ndarray, detail: dict[int, str],
+                 stats: HandStats, rot_off: list) -> dict[str, Any] | None:
+    """Checks of one robot's rows (vectorised); marks rejects in ``reason``/``detail`` and
+    returns the surviving rows: idx, t, rot (as stored), quat, joints."""
+    t, rot, joints = split_vectors(qfull, layout)
+    bad = ~np.isfinite(qfull).all(axis=1)
+    for i in idx[bad].tolist():
+        reason[i], detail[i] = _NONFINITE, "q holds NaN or inf"
+    ok = ~bad
+    R = np.zeros((len(idx), 3, 3))
+    if layout.rotation == "rot6d":
+        rep = rot6d_report(rot)
+        degenerate = ok & rep.bad
+        for k in np.flatnonzero(degenerate).tolist():
+            reason[idx[k]] = _ROTATION
+            detail[idx[k]] = (f"rot6d {np.round(rot[k].astype(float), 6).tolist()} has a zero or "
+                              "two parallel columns")
+        ok &= ~degenerate
+    R[ok] = rotation_to_matrix(rot[ok], layout.rotation)
+    notrot = ok & not_rotation(R)
+    for k in np.flatnonzero(notrot).tolist():
+        reason[idx[k]], detail[idx[k]] = _ROTATION, "the root rotation does not decode to a rotation"
+    ok &= ~notrot
+    lo, hi = sh.arrays["joint_lower"], sh.arrays["joint_upper"]
+    checked = np.array([ty != "continuous" for ty in sh.attrs["joint_types"]], dtype=np.float64)
+    ex = limit_excess(joints, lo, hi, checked)
+    beyond = ok & (ex > tolerance).any(axis=1)
+    for k in np.flatnonzero(beyond).tolist():
+        j = int(ex[k].argmax())
+        reason[idx[k]] = _LIMITS
+        detail[idx[k]] = (f"{names[j]} = {float(joints[k, j]):.6g} is outside "
+                          f"[{lo[j]:.6g}, {hi[j]:.6g}] by {ex[k, j]:.3g} (tolerance "
+                          f"{tolerance:g})")
+    ok &= ~beyond
+    if not ok.any():
+        return None
+    near = ex[ok] > 0
+    stats.near_limit_values += int(near.sum())
+    stats.near_limit_rows += int(near.any(axis=1).sum())
+    stats.near_limit_max = max(stats.near_limit_max, float(ex[ok].max(initial=0.0)))
+    mimic = {k: (v[0], float(v[1]), float(v[2])) for k, v in sh.attrs["mimic"].items()}
+    for m, res in mimic_residuals(joints[ok], names, mimic).items():
+        acc = stats.mimic.setdefault(m, [0.0, 0.0, 0, 0])
+        acc[0] = max(acc[0], float(res.max()))
+        acc[1] += float(res.sum())
+        acc[2] += len(res)
+        acc[3] += int((res > MIMIC_TOL).sum())
+    if layout.rotation == "rot6d":
+        off = np.maximum(rep.norm_error[ok], rep.dot[ok])
+        rot_off[0] += int((off > 1e-4).sum())
+        rot_off[1] = max(rot_off[1], float(rep.norm_error[ok].max()))
+        rot_off[2] = max(rot_off[2], float(np.nanmax(rep.dot[ok])))
+    return {"idx": idx[ok], "t": t[ok], "rot": rot[ok], "quat": matrix_to_quat(R[ok]),
+            "joints": joints[ok]}
+
+
+def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.ndarray,
+                         store: Path, grasps_name: str, reason: np.ndarray,
+                         detail: dict[int, str]) -> np.ndarray:
+    """Write the contact maps of rows ``sel`` (source order) to a Zarr group at ``store``,
+    chunk by chunk (memory stays bounded); rows whose map holds NaN/inf are rejected instead.
+
+    Returns:
+        (len(sel),) bool: the row kept (its map is row ``keep[:i].sum()`` of the store).
+    """
+    shape = rows.cmap_shape
+    assert shape is not None and rows.cmap is not None
+    P = int(math.prod(shape))
+    g = zarr.open_group(str(store), mode="w")
+    arr = g.create_array("cmap", shape=(max(len(sel), 1), P), dtype="float32",
+                         chunks=(CMAP_CHUNK, P), shards=(CMAP_SHARD, P), compressors=None)
+    keep = np.ones(len(sel), bool)
+    buf = np.empty((CMAP_SHARD, P), np.float32)
+    filled, written = 0, 0
+
+    def flush(block: np.ndarray, at: int) -> None:
+        arr[at:at + len(block)] = block
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = None
+        for a in range(0, len(sel), CMAP_SHARD):
+            src = sel[a:a + CMAP_SHARD]
+            block, _ = tf.gather_f32(rows.cmap, src, P, free=True)
+            fin = np.isfinite(block).all(axis=1)
+            for k in np.flatnonzero(~fin).tolist():
+                reason[src[k]], detail[int(src[k])] = _NONFINITE, "contact map holds NaN or inf"
+            keep[a:a + len(src)] = fin
+            good = block[fin] if not fin.all() else block
+            while len(good):
+                take = min(CMAP_SHARD - filled, len(good))
+                buf[filled:filled + take] = good[:take]
+                good = good[take:]
+                filled += take
+                if filled == CMAP_SHARD:
+                    if pending is not None:
+                        pending.result()
+                    pending = pool.submit(flush, buf.copy(), written)
+                    written += filled
+                    filled = 0
+        if pending is not None:
+            pending.result()
+    if filled:
+        flush(buf[:filled], written)
+        written += filled
+    arr.resize((written, P))
+    kept = np.flatnonzero(keep)
+    g.create_array("row", data=np.arange(written, dtype=np.int64), chunks=(max(written, 1),))
+    g.create_array("grasp_key", data=keys[kept].astype(np.uint64), chunks=(max(written, 1),))
+    attrs = {"schema": CMAP_STORE.kind, "schema_version": CMAP_STORE.version,
+             "grasps": grasps_name, "point_shape": list(shape)}
+    g.attrs.update(attrs)
+    validate_group({k: g[k] for k in g.array_keys()}, attrs, CMAP_STORE, path=store)
+    return keep
+
+
+def _take(names: list[str] | tuple[str, ...], codes: np.ndarray) -> pa.Array:
+    """(N,) codes into ``names`` → an Arrow string array (no Python strings per row)."""
+    return pa.array(list(names), pa.string()).take(pa.array(codes.astype(np.int64)))
+
+
+def _list_array(values: np.ndarray, offsets: np.ndarray) -> pa.ListArray:
+    return pa.ListArray.from_arrays(pa.array(offsets.astype(np.int32)),
+                                    pa.array(values, type=pa.float32()))
+
+
+def _write_tables(*, rows: Rows, reason: np.ndarray, detail: dict[int, str], sel: np.ndarray,
+                  keep: np.ndarray, ids: list[str], hand_code: np.ndarray,
+                  hand_names: list[str], obj_code: np.ndarray, split_code: np.ndarray,
+                  t: np.ndarray, quat: np.ndarray, rot: np.ndarray, qv: np.ndarray,
+                  offsets: np.ndarray, layout: Layout, hands: dict[str, StoredHand],
+                  source: str, out: Path, rejects: Path, contact_maps: str | None,
+                  info: Any) -> None:
+    """Build the grasps and rejects tables from the numpy buffers and write both."""
+    k = np.flatnonzero(keep)
+    M = len(k)
+    lens = np.diff(offsets)[k]
+    qoff = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    if M == len(keep):
+        qvals = qv
+    else:
+        src = offsets[k][:, None]
+        qvals = np.empty(int(qoff[-1]), np.float32)
+        for J in np.unique(lens).tolist():
+            m = lens == J
+            qvals[qoff[:-1][m][:, None] + np.arange(J)] = qv[src[m] + np.arange(J)]
+    idx = sel[k]
+    kr = layout.rot_len
+    zero = np.zeros(M, np.int64)
+    cols = {
+        "grasp_id": pa.array(ids, pa.string()).take(pa.array(k)),
+        "hand": _take(hand_names, hand_code[k]),
+        "object": _take(rows.objects, obj_code[k]),
+        "split": _take(SPLITS, split_code[k]),
+        "root_t": pa.FixedSizeListArray.from_arrays(pa.array(t[k].ravel(), pa.float32()), 3),
+        "root_quat": pa.FixedSizeListArray.from_arrays(pa.array(quat[k].ravel(), pa.float32()),
+                                                       4),
+        "q": _list_array(qvals, qoff),
+        "source": _take([source], zero),
+        "source_index": pa.array(idx, pa.int64()),
+        "source_format": _take([layout.name], zero),
+        "source_robot": _take(rows.robots, rows.robot[idx]),
+        "source_root": _list_array(rot[k].ravel(), np.arange(M + 1) * kr),
+        "is_post_sim": pa.array(np.full(M, layout.is_post_sim), pa.bool_()),
+        "importer_version": _take([importer_version()], zero),
+    }
+    table = pa.table(cols, schema=GRASPS_SCHEMA)
+    used = [hand_names[i] for i in np.unique(hand_code[k]).tolist()]
+    hands_meta = {h: {"joint_names": list(hands[h].attrs["joint_names"]),
+                      "content_hash": hands[h].attrs["content_hash"],
+                      "root_link": hands[h].attrs["root_link"]} for h in used}
+    src_meta: dict[str, Any] = {"path": source, "format": layout.name, "rows": int(rows.n)}
+    if isinstance(info, dict) and "cmap_func" in info:
+        src_meta["cmap_func"] = _plain(info["cmap_func"])
+    if info is not None:
+        src_meta["info"] = _plain(info)
+    write_grasps(table, out, hands_meta, extra={"contact_maps": contact_maps,
+                                                "sources": [src_meta]})
+
+    bad = np.flatnonzero(reason > 0)
+    rej = pa.table({
+        "source": _take([source], np.zeros(len(bad), np.int64)),
+        "source_index": pa.array(bad, pa.int64()),
+        "source_robot": _take(rows.robots, rows.robot[bad]),
+        "object": _take(rows.objects, rows.obj[bad]),
+        "reason": _take(REJECT_REASONS, reason[bad].astype(np.int64) - 1),
+        "detail": pa.array([detail.get(int(i), "") for i in bad.tolist()], pa.string()),
+    }, schema=REJECTS_SCHEMA)
+    write_rejects(rej, rejects)
+
+
+def print_import_report(rep: ImportReport, root: Path) -> None:
+    L = rep.layout
+    rot = {"rot6d": "rot6d root", "euler_xyz": "Euler XYZ root"}[L.rotation]
+    echo(f"import {rep.source}: {rep.rows} rows, format {L.name} ({L.arity}-tuples, {rot}"
+         f"{', post-simulation poses' if L.is_post_sim else ''}"
+         f"{', contact maps' if L.has_contact_map else ''})")
+    for r, (h, n, k) in rep.robots.items():
+        echo(f"  robot {r or '<unreadable>'!r:24s} → {h or 'no hand':24s} {n:8d} rows, "
+             f"{k:8d} imported")
+    echo(f"  imported {rep.imported} → {_rel(rep.out, root)}"
+         + (f" (+ {rep.contact_maps} contact maps in {_rel(rep.cmap_path, root)})"
+            if rep.cmap_path is not None else ""))
+    total = sum(rep.rejected.values())
+    parts = ", ".join(f"{r} {rep.rejected[r]}" for r in REJECT_REASONS if rep.rejected[r])
+    echo(f"  rejected {total} → {_rel(rep.rejects, root)}" + (f": {parts}" if parts else ""))
+    echo("  split: " + ", ".join(f"{s} {rep.splits.get(s, 0)}" for s in SPLITS)
+         + (f" ({len(rep.unassigned_objects)} object(s) not in the split file, e.g. "
+            f"{rep.unassigned_objects[:3]})" if rep.unassigned_objects else ""))
+    for h, st in rep.hands.items():
+        if st.near_limit_values:
+            echo(f"  {h}: {st.near_limit_values} joint values in {st.near_limit_rows} rows "
+                 f"outside the limits within tolerance (max {st.near_limit_max:.3g}); kept as "
+                 "stored")
+        for m, (mx, total, seen, cnt) in st.mimic.items():
+            echo(f"  {h}: mimic {m}: |q − (k·q_leader + b)| max {mx:.3g}, mean "
+                 f"{total / max(seen, 1):.3g}, {cnt} rows > {MIMIC_TOL:g} (kept as stored)")
+    n_off, nerr, dot = rep.rot6d_off
+    if n_off:
+        echo(f"  rot6d: {n_off} rows are not two orthonormal columns (max |‖c‖−1| {nerr:.3g}, "
+             f"max |cos| {dot:.3g}); decoded by the symmetric Gram–Schmidt")
+    if rep.cast_rows:
+        warn(f"{rep.cast_rows} rows store q in another float type than float32: cast to "
+             "float32 (export will not reproduce them bit for bit)")
+    unknown = {r: n for r, (h, n, _) in rep.robots.items() if h is None and r}
+    if unknown:
+        warn(f"robot(s) {sorted(unknown)} have no hand: their rows are in the rejects file; "
+             "pass --hand-map ROBOT=HAND to import them")
+    echo(f"  {rep.seconds:.2f} s" + ("" if rep.fast_reader else " (read with torch.load)"))
+
+
+# =========================================================================== export
+
+
+@dataclass
+class ExportReport:
+    rows: int
+    layout: Layout
+    reused_root: int
+    converted_root: int
+    robots: dict[str, int]
+    out: Path
+
+
+def export_file(path: Path, *, target: str | None, out: Path, hand_map: dict[str, str]
+                ) -> ExportReport:
+    """Write a grasps file back as a torch file of ``target`` layout (default: the rows' own).
+
+    q joints and translation are copied bit for bit; the root rotation reuses ``source_root``
+    where it is in the target form (see :func:`pipeline.cmap_formats.export_rotation`)."""
+    path = Path(path)
+    table, meta = read_grasps(path)
+    check_rows(table, meta, path=path, recompute_ids=False)
+    fmts = sorted(set(table.column("source_format").to_pylist()))
+    if target is None:
+        if len(fmts) != 1:
+            raise InputError(f"rows come from several formats {fmts}", path=path,
+                             fix="pass --format cmap, cmap-filtered or multidex")
+        target = fmts[0]
+    if target not in LAYOUTS:
+        raise InputError(f"unknown format {target!r}", path=path,
+                         fix=f"use one of {', '.join(VARIANTS)}")
+    layout = LAYOUTS[target]
+    N = table.num_rows
+    hand = table.column("hand").to_numpy(zero_copy_only=False)
+    obj = table.column("object").to_pylist()
+    robot = np.array(table.column("source_robot").to_pylist(), dtype=object)
+    for h, name in hand_map.items():
+        if h not in meta["hands"]:
+            raise InputError(f"--hand-map {h}={name}: the file has no hand {h!r} (it has "
+                             f"{sorted(meta['hands'])})", path=path,
+                             fix="map a hand of the file: --hand-map HAND=ROBOT")
+        robot[hand == h] = name
+    t = table.column("root_t").combine_chunks().flatten().to_numpy().reshape(N, 3)
+    quat = table.column("root_quat").combine_chunks().flatten().to_numpy().reshape(N, 4)
+    rvals, roff = list_column(table.column("source_root"))
+    rlen = np.diff(roff)
+    padded = np.full((N, 6), np.nan, np.float32)
+    for k in range(6):
+        m = rlen > k
+        padded[m, k] = rvals[roff[:-1][m] + k]
+    src_rot = np.where(rlen == 3, "euler_xyz", "rot6d")
+    rot, reused = export_rotation(quat, padded, src_rot, layout.rotation)
+    qvals, qoff = list_column(table.column("q"))
+    qs: list = [None] * N
+    for h in np.unique(hand).tolist():
+        rows_h = np.flatnonzero(hand == h)
+        J = len(meta["hands"][h]["joint_names"])
+        joints = qvals[qoff[:-1][rows_h][:, None] + np.arange(J)]
+        full = torch.from_numpy(join_vectors(t[rows_h], rot[rows_h], joints))
+        for i, v in zip(rows_h.tolist(), full.unbind(0)):
+            qs[i] = v
+    cmaps: list | None = None
+    if layout.has_contact_map:
+        cmaps = _contact_maps_for_export(path, meta, table)
+    info: dict[str, Any] = export_info(robot.tolist(), obj)
+    funcs = {json.dumps(s["cmap_func"]) for s in meta.get("sources", []) if "cmap_func" in s}
+    if layout.has_contact_map and len(funcs) == 1:
+        info["cmap_func"] = json.loads(funcs.pop())
+    rnames = robot.tolist()
+    if cmaps is not None:
+        md = list(zip(cmaps, qs, obj, rnames))
+    else:
+        md = list(zip(qs, obj, rnames))
+    with atomic_path(out) as tmp:
+        torch.save({"info": info, "metadata": md}, tmp)
+    return ExportReport(N, layout, int(reused.sum()), int((~reused).sum()),
+                        dict(Counter(rnames)), out)
+
+
+def _contact_maps_for_export(path: Path, meta: dict[str, Any], table: pa.Table) -> list:
+    name = meta.get("contact_maps")
+    if not name:
+        raise InputError("has no contact maps (its rows came from a 3-tuple source), so it "
+                         "cannot be written as cmap 4-tuples", path=path,
+                         fix="export with --format cmap-filtered or multidex")
+    arrays, attrs = open_cmap_store(path.parent / name)
+    row = arrays["row"][...]
+    have = np.full(table.num_rows, -1, np.int64)
+    have[row] = np.arange(len(row))
+    missing = int((have < 0).sum())
+    if missing:
+        raise InputError(f"{missing} of {table.num_rows} rows have no contact map", path=path,
+                         fix="export with --format cmap-filtered or multidex")
+    maps = arrays["cmap"][...]
+    shape = tuple(attrs["point_shape"])
+    T = torch.from_numpy(maps[have].reshape((table.num_rows,) + shape))
+    return list(T.unbind(0))
+
+
+# =========================================================================== commands
+
+
+FORMAT_HELP = "cmap | cmap-filtered | multidex"
+
+
+@reports_errors
+def import_grasps(
+        source: Annotated[Path, typer.Option(help="CMap-style torch file (.pt)")],
+        split: Annotated[Optional[Path], typer.Option(
+            help='split JSON {"train": [...], "validate": [...]} by object name '
+                 "[params: grasps.split; '' = none]")] = None,
+        hand_map: Annotated[Optional[list[str]], typer.Option(
+            help="ROBOT=HAND: the store hand of a robot name in the file (repeatable) "
+                 "[params: grasps.hand_map; default: the same name]")] = None,
+        format: Annotated[Optional[str], typer.Option(
+            help=f"force a layout: {FORMAT_HELP} [params: grasps.format; auto = detect]")]
+        = None,
+        out: Annotated[Optional[Path], typer.Option(
+            help="grasps Parquet [default: <grasps.dir>/<source stem>.parquet]")] = None,
+        rejects: Annotated[Optional[Path], typer.Option(
+            help="rejects Parquet [default: <out stem>.rejects.parquet]")] = None,
+        store: Annotated[Optional[Path], typer.Option(
+            help="hands store [params: hands.store]")] = None,
+        tolerance: Annotated[Optional[float], typer.Option(
+            help="joint-limit tolerance, rad or m; beyond it a row is rejected "
+                 "[params: grasps.tolerance]")] = None,
+) -> None:
+    """Import a CMapDataset / CMapDataset_filtered / MultiDex torch file into a grasps Parquet
+    (+ rejects, + contact maps for 4-tuple files)."""
+    root, params = context()
+    src = user_path(source, root)
+    store_p = resolve_path(store, params, "hands.store", root)
+    tol = tolerance if tolerance is not None else param(params, "grasps.tolerance", float,
+                                                        root=root)
+    if not (tol >= 0):
+        raise ParamsError(f"tolerance must be >= 0, got {tol}", fix="pass --tolerance 1e-3")
+    fmt = format if format is not None else param(params, "grasps.format", str, root=root)
+    if fmt not in ("auto",) + VARIANTS:
+        raise ParamsError(f"unknown format {fmt!r}", fix=f"use auto, {FORMAT_HELP}")
+    mapping = dict(param(params, "grasps.hand_map", dict, root=root))
+    mapping.update(parse_pairs(hand_map, "ROBOT=HAND"))
+    split_p: Path | None
+    if split is not None:
+        split_p = user_path(split, root) if str(split) else None
+    else:
+        s = param(params, "grasps.split", str, root=root)
+        split_p = root / s if s else None
+    out_p = (user_path(out, root) if out is not None
+             else param(params, "grasps.dir", Path, root=root) / f"{src.stem}.parquet")
+    rej_p = (user_path(rejects, root) if rejects is not None
+             else out_p.parent / f"{out_p.name.removesuffix('.parquet')}.rejects.parquet")
+    if rej_p.resolve() == out_p.resolve():
+        raise ParamsError("--rejects and --out are the same file", fix="pass another --rejects")
+    rep = import_file(src, hands_store=store_p, hand_map=mapping,
+                      forced=None if fmt == "auto" else fmt, tolerance=tol,
+                      split=read_split(split_p) if split_p else None, out=out_p,
+                      rejects=rej_p, project_root=root)
+    print_import_report(rep, root)
+
+
+@reports_errors
+def export_grasps(
+        grasps: Annotated[Path, typer.Option(help="grasps Parquet written by `import`")],
+        out: Annotated[Path, typer.Option(help="torch file to write (.pt)")],
+        format: Annotated[Optional[str], typer.Option(
+            help=f"{FORMAT_HELP} [default: the format the rows came from]")] = None,
+        hand_map: Annotated[Optional[list[str]], typer.Option(
+            help="HAND=ROBOT: robot name to write for a hand (repeatable) "
+                 "[default: the robot name of the source]")] = None,
+) -> None:
+    """Write grasps back as a CMap-style torch file ({'info', 'metadata'} of tuples)."""
+    root, _ = context()
+    rep = export_file(user_path(grasps, root), target=format, out=user_path(out, root),
+                      hand_map=parse_pairs(hand_map, "HAND=ROBOT"))
+    echo(f"export: {rep.rows} grasps → {_rel(rep.out, root)} as {rep.layout.name} "
+         f"({rep.layout.arity}-tuples); root rotation as stored for {rep.reused_root} rows, "
+         f"converted for {rep.converted_root}")
+    for r, n in rep.robots.items():
+        echo(f"  robot {r!r}: {n}")
+
+
+@app.command("validate")
+@reports_errors
+def validate(file: Annotated[Path, typer.Argument(help="grasps Parquet")],
+             store: Annotated[Optional[Path], typer.Option(
+                 help="hands store [params: hands.store]")] = None) -> None:
+    """Re-derive every invariant of a grasps file against the hands store; exit 2 on the first
+    violation."""
+    root, params = context()
+    store_p = resolve_path(store, params, "hands.store", root)
+    p = user_path(file, root)
+    s = validate_grasps(p, store_p)
+    echo(f"ok: {_rel(p, root)}: {s['rows']} grasps, "
+         + ", ".join(f"{h} {n}" for h, n in s["hands"].items())
+         + (f"; {s['contact_maps']} contact maps" if s["contact_maps"] else "")
+         + (f"; {s['duplicate_ids']} duplicate grasp ids (identical grasps)"
+            if s["duplicate_ids"] else ""))
+
+
+@app.command("stats")
+@reports_errors
+def stats(file: Annotated[Path, typer.Argument(help="grasps Parquet")]) -> None:
+    """Counts per hand × object × split."""
+    root, _ = context()
+    p = user_path(file, root)
+    table, _meta = read_grasps(p)
+    g = table.group_by(["hand", "object", "split"]).aggregate([("grasp_id", "count")])
+    g = g.sort_by([("hand", "ascending"), ("object", "ascending"), ("split", "ascending")])
+    echo(f"{_rel(p, root)}: {table.num_rows} grasps")
+    echo(f"{'hand':24s} {'object':32s} {'split':10s} {'grasps':>8s}")
+    for h, o, s, c in zip(*(g.column(k).to_pylist() for k in
+                            ("hand", "object", "split", "grasp_id_count"))):
+        echo(f"{h:24s} {o:32s} {s:10s} {c:8d}")
+    for key in ("hand", "split"):
+        t = table.group_by([key]).aggregate([("grasp_id", "count")]).sort_by(key)
+        echo(f"per {key}: " + ", ".join(f"{a} {b}" for a, b in zip(
+            t.column(key).to_pylist(), t.column("grasp_id_count").to_pylist())))
