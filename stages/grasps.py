@@ -60,9 +60,12 @@ from stages.common import context, echo, reports_errors, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Imported grasp files: validate, stats.")
 
-CMAP_CHUNK = 1024        # contact maps per Zarr chunk (8 MB at 2048 points)
-CMAP_SHARD = 8192        # contact maps per shard file
+# Contact maps per Zarr chunk (64 MB at 2048 points; 25 files for 200k grasps). Sharded
+# 1024-row chunks write at a third of the speed (measured: 0.30 vs 0.16 s per 128 MB), which
+# alone would take 4 s of the 10 s import budget for 200k maps.
+CMAP_CHUNK = 8192
 GATHER_VALUES = 1 << 22  # values per vectorised gather (bounds the index array: 32 MB)
+GATHER_ROWS = 1 << 14    # rows per gather chunk (bounds the file pages touched: ≤ 64 MB)
 MIMIC_TOL = 1e-6         # rad / m: a mimic residual above this counts as a violation
 
 
@@ -195,11 +198,17 @@ class TorchFile:
         reader = torch._C.PyTorchFileReader(str(self.path))
         if reader.has_record("byteorder") and reader.get_record("byteorder") != b"little":
             raise _NotFast("big-endian")
-        with no_gc():
-            obj = _FastUnpickler(reader.get_record("data.pkl")).load()
         with open(self.path, "rb") as f:
             self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         self._reader = reader
+        # the record index is numpy work (releases the GIL): build it while unpickling
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            index = pool.submit(zip_index, self._mm)
+            try:
+                with no_gc():
+                    obj = _FastUnpickler(reader.get_record("data.pkl")).load()
+            finally:
+                self._zip = index.result() or False
         return obj
 
     def _load_torch(self) -> Any:
@@ -283,9 +292,6 @@ class TorchFile:
 
     def _records(self, keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
         """(data offsets, sizes) of storage records ``keys``."""
-        if self._zip is None:
-            assert self._mm is not None
-            self._zip = zip_index(self._mm) or False
         if self._zip and keys:
             z = self._zip
             try:
@@ -357,7 +363,8 @@ class TorchFile:
             return out
         view = self._view(dtype)
         first = start // isz
-        step = max(1, GATHER_VALUES // max(width, 1))
+        # rows per chunk: bounded by the index size and by the pages touched between releases
+        step = max(1, min(GATHER_VALUES // max(width, 1), GATHER_ROWS))
         contiguous = bool((es == 1).all())
         for a in range(0, n, step):
             b = min(n, a + step)
@@ -475,7 +482,14 @@ def zip_index(mm: mmap.mmap) -> ZipIndex | None:
     method, size, local = _u16(cd, p + 10), _u32(cd, p + 20), _u32(cd, p + 42)
     if method.any() or (size == 0xFFFFFFFF).any() or (local == 0xFFFFFFFF).any():
         return None
-    data = local + 30 + _u16(buf, local + 26) + _u16(buf, local + 28)
+    # data offset = after the local header's name and extra field; reading them touches one
+    # page per record, so release the pages every 32k records (RSS would grow by the file)
+    data = np.empty_like(local)
+    for a in range(0, len(local), 1 << 15):
+        h = local[a:a + (1 << 15)]
+        data[a:a + len(h)] = h + 30 + _u16(buf, h + 26) + _u16(buf, h + 28)
+        if hasattr(mmap, "MADV_DONTNEED"):
+            mm.madvise(mmap.MADV_DONTNEED)
     # storage records: "<archive>/data/<int>"; the archive folder is the first name's
     start = p + 46
     first = bytes(cd[start[0]:start[0] + name_len[0]])
@@ -1014,9 +1028,9 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.nd
     P = int(math.prod(shape))
     g = zarr.open_group(str(store), mode="w")
     arr = g.create_array("cmap", shape=(max(len(sel), 1), P), dtype="float32",
-                         chunks=(CMAP_CHUNK, P), shards=(CMAP_SHARD, P), compressors=None)
+                         chunks=(CMAP_CHUNK, P), compressors=None)
     keep = np.ones(len(sel), bool)
-    buf = np.empty((CMAP_SHARD, P), np.float32)
+    buf = np.empty((CMAP_CHUNK, P), np.float32)
     filled, written = 0, 0
 
     def flush(block: np.ndarray, at: int) -> None:
@@ -1024,8 +1038,8 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.nd
 
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = None
-        for a in range(0, len(sel), CMAP_SHARD):
-            src = sel[a:a + CMAP_SHARD]
+        for a in range(0, len(sel), CMAP_CHUNK):
+            src = sel[a:a + CMAP_CHUNK]
             block, _ = tf.gather_f32(rows.cmap, src, P, free=True)
             fin = np.isfinite(block).all(axis=1)
             for k in np.flatnonzero(~fin).tolist():
@@ -1033,11 +1047,11 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.nd
             keep[a:a + len(src)] = fin
             good = block[fin] if not fin.all() else block
             while len(good):
-                take = min(CMAP_SHARD - filled, len(good))
+                take = min(CMAP_CHUNK - filled, len(good))
                 buf[filled:filled + take] = good[:take]
                 good = good[take:]
                 filled += take
-                if filled == CMAP_SHARD:
+                if filled == CMAP_CHUNK:
                     if pending is not None:
                         pending.result()
                     pending = pool.submit(flush, buf.copy(), written)
