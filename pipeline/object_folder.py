@@ -1,8 +1,10 @@
 """Object folders: ``data/objects/<dataset>/<name>/`` → object id ``<dataset>+<name>``.
 
-A folder holds one mesh (``.stl``, ``.obj``, ``.ply``, ``.glb``; preference in that order, then
-sorted by name) and optionally a URDF (ignored for geometry: URDFs of object sets often move the
-mesh, see ``conventions.md``) and an ``object.yaml``::
+A folder holds a mesh (``.stl``, ``.obj``, ``.ply``, ``.glb``) and optionally a URDF and an
+``object.yaml``. With several meshes, the one the URDF names as ``<visual>`` wins, then names
+that do not look like collision geometry, then the format order above. The URDF's *origin* is
+ignored: URDFs of object sets often move the mesh (see ``conventions.md``), while grasp data
+is expressed in the mesh file's frame. ``object.yaml``::
 
     mesh: pybullet_data:duck.obj    # a mesh shipped in an installed package, referenced, not copied
     scale: 0.05                     # uniform or [sx, sy, sz]; applied to the mesh file's units
@@ -14,10 +16,12 @@ The object frame is the mesh file's own frame, scaled (the CMap convention).
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
+from lxml import etree
 
 from pipeline.errors import InputError
 
@@ -47,6 +51,38 @@ def _package_path(ref: str, where: Path) -> Path:
                      fix="use pybullet_data:FILE or a path inside the object folder")
 
 
+_COLLISION_NAMES = re.compile(r"collision|vhacd|convex|(^|_)col(_|\.|$)", re.I)
+
+
+def _urdf_visual_meshes(folder: Path) -> list[str]:
+    """Mesh filenames named by ``<visual>`` elements of URDFs in the folder (file order)."""
+    names: list[str] = []
+    for u in sorted(folder.glob("*.urdf")):
+        try:
+            root = etree.parse(str(u), etree.XMLParser(recover=True)).getroot()
+        except (etree.XMLSyntaxError, OSError):
+            continue
+        if root is None:
+            continue
+        names += [m.get("filename", "") for m in root.iterfind(".//visual/geometry/mesh")]
+    return [Path(n.split("://")[-1]).name for n in names if n]
+
+
+def _mesh_candidates(folder: Path) -> list[Path]:
+    """Mesh files of the folder, best first: the one a URDF names as visual, then files not
+    named like collision geometry (``collision``, ``vhacd``, ``convex``), then by format
+    preference and name."""
+    files = [p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES and p.is_file()]
+    visual = _urdf_visual_meshes(folder)
+
+    def rank(p: Path) -> tuple:
+        named = visual.index(p.name) if p.name in visual else len(visual)
+        return (named, bool(_COLLISION_NAMES.search(p.name)),
+                MESH_SUFFIXES.index(p.suffix.lower()), p.name)
+
+    return sorted(files, key=rank)
+
+
 def read_object(folder: Path, dataset: str | None = None) -> ObjectSource:
     """Describe the object in ``folder`` (its parent folder is the dataset)."""
     folder = Path(folder)
@@ -73,8 +109,7 @@ def read_object(folder: Path, dataset: str | None = None) -> ObjectSource:
             raise InputError(f"object.yaml names mesh {ref!r}, which does not exist ({mesh})",
                              path=y, fix="correct the mesh entry")
     else:
-        found = sorted((p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES),
-                       key=lambda p: (MESH_SUFFIXES.index(p.suffix.lower()), p.name))
+        found = _mesh_candidates(folder)
         if not found:
             raise InputError("no mesh in the object folder", path=folder,
                              fix=f"add a {'/'.join(MESH_SUFFIXES)} file or an object.yaml "
