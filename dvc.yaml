@@ -52,6 +52,27 @@ stages:
       - artifacts/objects.zarr
       - artifacts/objects.parquet
 
+  # One stage per configured source (none by default: the default pipeline makes its own data).
+  grasps:
+    foreach: ${grasps.imports}
+    do:
+      cmd: somo-data import --source ${item.source} --split ${item.split} --format ${item.format} --out ${grasps.dir}/${key}/grasps.parquet
+      deps:
+        - ${item.source}
+        - ${item.split}
+        - artifacts/hands.zarr
+        - pipeline/cmap_formats.py
+        - pipeline/torch_file.py
+        - pipeline/rotations.py
+        - stages/grasps.py
+        - schemas/grasps.py
+      params:
+        - grasps.tolerance
+        - grasps.hand_map
+        - hands.store
+      outs:
+        - ${grasps.dir}/${key}
+
   prior:
     cmd: somo-data prior
     deps:

@@ -25,6 +25,14 @@ objects:
     mcts_iterations: 60        # CoACD search budget (its default 150 is ~3x slower)
     mcts_depth: 2
 
+grasps:
+  dir: artifacts/grasps        # `import` default output: <source stem>.parquet (+ .rejects.parquet, .cmap.zarr)
+  split: ""                    # split JSON {"train": [...], "validate": [...]} by object name; "" = every object unassigned
+  format: auto                 # auto (tuple arity + q length) | cmap | cmap-filtered | multidex
+  tolerance: 1.0e-3            # rad or m a joint may lie outside its URDF limit (kept, reported); beyond → rejects
+  hand_map: {}                 # robot name in the files → hand in the store, e.g. {allegro: cmap_allegro}
+  imports: {}                  # `grasps@NAME` DVC stages: NAME: {source: FILE.pt, split: FILE.json, format: auto}
+
 prior:
   dir: artifacts/prior         # <hand>.zarr per hand
   n: 20000                     # FK samples per hand

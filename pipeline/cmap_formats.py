@@ -3,13 +3,12 @@ reads and writes the torch files).
 
 Three layouts (``../shared/reference/cmap_formats.md``), one grasp per ``metadata`` tuple:
 
-========================  =================================  ==================  ===========
-variant                   tuple                              q layout            length
-========================  =================================  ==================  ===========
-``cmap``                  ``(cmap (P, 1), q, object, robot)``  ``[t, rot6d, joints]``  9 + J
-``cmap-filtered``         ``(q, object, robot)``             ``[t, euler, joints]``  6 + J
-``multidex``              ``(q, object, robot)``             ``[t, rot6d, joints]``  9 + J
-========================  =================================  ==================  ===========
+- ``cmap`` (GenDexGrasp CMapDataset): ``(cmap (P, 1), q, object, robot)``,
+  q = ``[t, rot6d, joints]``, length 9 + J;
+- ``cmap-filtered`` (D(R,O) CMapDataset_filtered, post-simulation poses): ``(q, object, robot)``,
+  q = ``[t, euler, joints]``, length 6 + J;
+- ``multidex`` (MultiDex, MultiDex_filtered): ``(q, object, robot)``, q = ``[t, rot6d, joints]``,
+  length 9 + J.
 
 ``t`` (3,) m is the root-frame origin in the object frame; the root rotation R (root frame →
 object frame, ``p_obj = R · p_root + t``) is stored as intrinsic XYZ Euler angles

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import typer
 
-from stages import hands, objects, prior
+from stages import grasps, hands, objects, prior
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="Build, check and use dexterous-grasp datasets for many robot hands.")
 app.add_typer(hands.app, name="hands")
 app.add_typer(objects.app, name="objects")
+app.command("import")(grasps.import_grasps)
+app.command("export")(grasps.export_grasps)
+app.add_typer(grasps.app, name="grasps")
 app.command("prior")(prior.prior)
 
 

@@ -6,34 +6,23 @@ grasps Parquet (``schemas/grasps.py``), a rejects Parquet that lists every row n
 why, and — for 4-tuple sources — the contact maps in ``<out stem>.cmap.zarr``. Export writes the
 torch layout back; import → export → import is bit-identical in q for every layout.
 
-Loading is as safe as ``torch.load(weights_only=True)`` and much faster for 10⁵ small tensors
-(torch's weights-only unpickler is pure Python: 27 s for 200k rows, measured): a restricted
-C unpickler accepts only plain containers, strings, numbers and CPU float tensors, and reads
-tensor bytes straight from the zip records (memory-mapped, vectorised gathers). Any file it does
-not understand is handed to ``torch.load(weights_only=True)`` unchanged, so the outcome (loaded,
-or refused as needing code) is exactly torch's.
+Files are read by :mod:`pipeline.torch_file` (as safe as ``torch.load(weights_only=True)``,
+about 10× faster on 10⁵ small tensors).
 """
 
 from __future__ import annotations
 
-import contextlib
-import gc
-import io
+import asyncio
 import json
 import math
-import mmap
-import pickle
-import re
 import shutil
-import struct
+import sys
 import time
-import warnings
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
-from operator import attrgetter, itemgetter
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -42,6 +31,9 @@ import pyarrow as pa
 import torch
 import typer
 import zarr
+from zarr.codecs import BytesCodec
+from zarr.codecs.bytes import Endian
+from zarr.core.buffer import default_buffer_prototype
 
 from pipeline.atomic import atomic_path
 from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
@@ -52,6 +44,9 @@ from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
 from pipeline.errors import InputError, ParamsError
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.params import param, resolve_path
+from pipeline.torch_file import (REASON_LENGTH, REASON_LIMITS, REASON_MALFORMED, REASON_NONFINITE,
+                                 REASON_ROTATION, REASON_UNKNOWN, Rows, TorchFile, no_gc,
+                                 to_plain, unpack_rows)
 from schemas.core import validate_group
 from schemas.grasps import (CMAP_STORE, GRASPS_SCHEMA, REJECT_REASONS, REJECTS_SCHEMA, SPLITS,
                             check_rows, grasp_digests, list_column, open_cmap_store,
@@ -61,11 +56,9 @@ from stages.common import context, echo, reports_errors, user_path, warn
 app = typer.Typer(no_args_is_help=True, help="Imported grasp files: validate, stats.")
 
 # Contact maps per Zarr chunk (64 MB at 2048 points; 25 files for 200k grasps). Sharded
-# 1024-row chunks write at a third of the speed (measured: 0.30 vs 0.16 s per 128 MB), which
-# alone would take 4 s of the 10 s import budget for 200k maps.
+# 1024-row chunks write at half the speed (measured: 0.30 vs 0.16 s per 128 MB), which alone
+# would take 4 s of the 10 s import budget for 200k maps.
 CMAP_CHUNK = 8192
-GATHER_VALUES = 1 << 22  # values per vectorised gather (bounds the index array: 32 MB)
-GATHER_ROWS = 1 << 14    # rows per gather chunk (bounds the file pages touched: ≤ 64 MB)
 MIMIC_TOL = 1e-6         # rad / m: a mimic residual above this counts as a violation
 
 
@@ -75,581 +68,6 @@ def importer_version() -> str:
     except importlib_metadata.PackageNotFoundError:
         v = "unknown"
     return f"somo-data {v} cmap-import/{IMPORTER_REVISION}"
-
-
-# =========================================================================== torch file reading
-
-
-@contextlib.contextmanager
-def no_gc() -> Iterator[None]:
-    """Pause the cyclic garbage collector: with 10⁵–10⁶ row objects alive, each automatic
-    collection walks all of them (measured: building 200k tuples 0.5 s → 0.03 s)."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
-
-
-class _NotFast(Exception):
-    """The fast reader does not handle this file; torch.load decides."""
-
-
-class _Ref:
-    """A tensor inside a torch zip file, not read: its storage's persistent id
-    ``('storage', dtype, key, location, numel)``, element offset, size and stride."""
-
-    __slots__ = ("storage", "offset", "size", "stride")
-
-    def __init__(self, storage: tuple, offset: int, size: tuple, stride: tuple) -> None:
-        self.storage, self.offset, self.size, self.stride = storage, offset, size, stride
-
-
-def _rebuild(storage: tuple, offset: int, size: tuple, stride: tuple, *rest: Any) -> _Ref:
-    return _Ref(storage, offset, size, stride)
-
-
-def _storage_id(pid: Any) -> Any:
-    if pid.__class__ is not tuple or len(pid) != 5 or pid[0] != "storage":
-        raise _NotFast("persistent id")
-    return pid
-
-
-_STORAGES = {"FloatStorage": np.dtype("<f4"), "DoubleStorage": np.dtype("<f8"),
-             "HalfStorage": np.dtype("<f2")}
-_F4 = np.dtype("<f4")
-
-
-class _FastUnpickler(pickle.Unpickler):
-    """The C unpickler restricted to plain containers and CPU float tensors: no code runs, and a
-    tensor costs two tiny Python calls (its data is located afterwards, column-wise)."""
-
-    def __init__(self, data: bytes) -> None:
-        super().__init__(io.BytesIO(data))
-        self.persistent_load = _storage_id
-
-    def find_class(self, module: str, name: str) -> Any:
-        if module == "torch._utils" and name == "_rebuild_tensor_v2":
-            return _rebuild
-        if module == "collections" and name == "OrderedDict":
-            return dict
-        if module == "torch" and name in _STORAGES:
-            return _STORAGES[name]
-        raise _NotFast(f"{module}.{name}")
-
-
-@dataclass
-class TensorColumn:
-    """N elements of one tuple position, described by (N,) arrays.
-
-    ``ok`` marks usable tensors (float, data inside its record, contiguous or 1-D strided);
-    ``why`` says why the others are not. ``shape_code`` indexes ``shapes``, ``dtype_code``
-    indexes ``dtypes``. Fast path: ``byte`` (file offset of element 0) and ``estride`` (element
-    stride of 1-D tensors); fallback: ``items`` (torch tensors)."""
-
-    ok: np.ndarray
-    numel: np.ndarray
-    shape_code: np.ndarray
-    shapes: list[tuple[int, ...]]
-    dtype_code: np.ndarray
-    dtypes: list[np.dtype]
-    why: dict[int, str]
-    byte: np.ndarray | None = None
-    estride: np.ndarray | None = None
-    items: list | None = None
-
-    def exact(self) -> np.ndarray:
-        """(N,) stored as float32 (no cast needed)."""
-        f4 = np.array([d == _F4 for d in self.dtypes] + [False], bool)
-        return f4[self.dtype_code]
-
-
-def _codes(values: list, first: tuple = ()) -> tuple[np.ndarray, list]:
-    """Hashable values → (codes (N,), distinct values in first-seen order, after ``first``)."""
-    uniq = list(dict.fromkeys([*first, *dict.fromkeys(values)]))
-    lut = {v: i for i, v in enumerate(uniq)}
-    return np.fromiter(map(lut.__getitem__, values), np.int64, len(values)), uniq
-
-
-class TorchFile:
-    """A ``torch.save`` file opened for column-wise access to its tensors.
-
-    ``obj`` is the unpickled top-level object; its tensors are :class:`_Ref` (fast path) or
-    ``torch.Tensor`` (``torch.load(weights_only=True)`` fallback). :meth:`column` describes a
-    list of tensor elements, :meth:`gather` reads many of them into one (n, width) array.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        self._mm: mmap.mmap | None = None
-        self._reader: Any = None
-        self._zip: ZipIndex | None | bool = None
-        self._views: dict[np.dtype, np.ndarray] = {}
-        try:
-            self.obj, self.fast = self._load_fast(), True
-        except (_NotFast, RuntimeError, pickle.UnpicklingError, ValueError, EOFError,
-                OSError, IndexError, TypeError, AttributeError):
-            self.close()
-            self.obj, self.fast = self._load_torch(), False
-
-    def _load_fast(self) -> Any:
-        reader = torch._C.PyTorchFileReader(str(self.path))
-        if reader.has_record("byteorder") and reader.get_record("byteorder") != b"little":
-            raise _NotFast("big-endian")
-        with open(self.path, "rb") as f:
-            self._mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        self._reader = reader
-        # the record index is numpy work (releases the GIL): build it while unpickling
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            index = pool.submit(zip_index, self._mm)
-            try:
-                with no_gc():
-                    obj = _FastUnpickler(reader.get_record("data.pkl")).load()
-            finally:
-                self._zip = index.result() or False
-        return obj
-
-    def _load_torch(self) -> Any:
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                return torch.load(self.path, weights_only=True, map_location="cpu")
-        except pickle.UnpicklingError as e:
-            msg = str(e)
-            if "Unsupported global" in msg or "GLOBAL" in msg:
-                m = re.search(r"GLOBAL ([\w.]+)", msg)
-                what = f" ({m.group(1)})" if m else ""
-                raise InputError(f"is not a plain torch file: loading it needs code{what}",
-                                 path=self.path,
-                                 fix="re-save it with plain containers (dict, list, tuple, str, "
-                                     "float tensors), e.g. torch.save({'info': ..., 'metadata': "
-                                     "[...]}, path)") from None
-            raise InputError("is not a torch file (torch.load cannot read it)", path=self.path,
-                             fix="pass a file written by torch.save") from None
-        except Exception as e:  # torch raises many types for a non-torch file
-            raise InputError(f"is not a torch file ({type(e).__name__})", path=self.path,
-                             fix="pass a file written by torch.save") from None
-
-    # ---- describing tensors ------------------------------------------------------------------
-
-    @staticmethod
-    def is_tensor(x: Any) -> bool:
-        return type(x) is _Ref or isinstance(x, torch.Tensor)
-
-    def column(self, col: list) -> TensorColumn:
-        """Describe N elements (tensors, or anything else → not ok) without reading data."""
-        n = len(col)
-        ok = np.zeros(n, bool)
-        numel = np.full(n, -1, np.int64)
-        shape_code = np.full(n, -1, np.int64)
-        dtype_code = np.full(n, -1, np.int64)
-        why: dict[int, str] = {}
-        if not self.fast:
-            return self._column_torch(col, ok, numel, shape_code, dtype_code, why)
-        types = set(map(type, col))
-        if types == {_Ref}:
-            idx, refs = np.arange(n), col
-        else:
-            mask = np.fromiter((type(x) is _Ref for x in col), bool, n)
-            idx = np.flatnonzero(mask)
-            refs = [col[i] for i in idx.tolist()]
-            for i in np.flatnonzero(~mask).tolist():
-                why[i] = "not a tensor"
-        byte = np.zeros(n, np.int64)
-        estride = np.ones(n, np.int64)
-        if not len(refs):
-            return TensorColumn(ok, numel, shape_code, [], dtype_code, [], why, byte, estride)
-        sizes = list(map(attrgetter("size"), refs))
-        lay_code, layouts = _codes(list(zip(sizes, map(attrgetter("stride"), refs))))
-        shp_code, shapes = _codes(sizes)
-        storages = list(map(attrgetter("storage"), refs))
-        dt_code, dtypes = _codes(list(map(itemgetter(1), storages)))
-        if not all(isinstance(d, np.dtype) for d in dtypes):
-            raise InputError("a tensor's storage type is not a float storage", path=self.path,
-                             fix="re-save the file with float32 tensors")
-        rec_off, rec_size = self._records(list(map(itemgetter(2), storages)))
-        st_numel = np.fromiter(map(itemgetter(4), storages), np.int64, len(refs))
-        offset = np.fromiter(map(attrgetter("offset"), refs), np.int64, len(refs))
-        itemsize = np.array([d.itemsize for d in dtypes], np.int64)[dt_code]
-        # per layout: numel, element stride (1-D) or contiguity, extent in elements
-        lay = np.array([_layout_info(s, st) for s, st in layouts], np.int64).reshape(-1, 3)
-        l_numel, l_estride, l_extent = lay[lay_code].T
-        inside = ((offset >= 0) & (offset + l_extent <= st_numel)
-                  & (st_numel * itemsize <= rec_size))
-        usable = inside & (l_estride > 0)
-        ok[idx] = usable
-        numel[idx] = l_numel
-        shape_code[idx] = shp_code
-        dtype_code[idx] = dt_code
-        byte[idx] = rec_off + offset * itemsize
-        estride[idx] = np.maximum(l_estride, 1)
-        for k in np.flatnonzero(~usable).tolist():
-            why[int(idx[k])] = ("tensor data lies outside its record" if not inside[k] else
-                                "a non-contiguous tensor of more than one dimension")
-        return TensorColumn(ok, numel, shape_code, shapes, dtype_code, dtypes, why, byte, estride)
-
-    def _records(self, keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """(data offsets, sizes) of storage records ``keys``."""
-        if self._zip and keys:
-            z = self._zip
-            try:
-                k = np.fromiter(map(int, keys), np.int64, len(keys))
-            except ValueError:
-                k = None
-            if k is not None and k.min() >= 0 and k.max() < len(z.lut) and (z.lut[k] >= 0).all():
-                r = z.lut[k]
-                return z.data[r], z.size[r]
-        got = [(self._reader.get_record_offset(f"data/{k}"),
-                self._reader.get_record_size(f"data/{k}")) for k in keys]
-        a = np.array(got, np.int64).reshape(-1, 2)
-        return a[:, 0], a[:, 1]
-
-    @staticmethod
-    def _column_torch(col: list, ok: np.ndarray, numel: np.ndarray, shape_code: np.ndarray,
-                      dtype_code: np.ndarray, why: dict[int, str]) -> TensorColumn:
-        shapes: dict = {}
-        dtypes: dict = {}
-        for i, x in enumerate(col):
-            if not isinstance(x, torch.Tensor):
-                why[i] = "not a tensor"
-                continue
-            if not x.is_floating_point() or x.dtype == torch.bfloat16:
-                why[i] = f"a {str(x.dtype).removeprefix('torch.')} tensor, not float"
-                continue
-            ok[i] = True
-            numel[i] = x.numel()
-            shape_code[i] = shapes.setdefault(tuple(x.shape), len(shapes))
-            dtype_code[i] = dtypes.setdefault(np.dtype(str(x.dtype).removeprefix("torch.")),
-                                              len(dtypes))
-        return TensorColumn(ok, numel, shape_code, list(shapes), dtype_code, list(dtypes), why,
-                            items=col)
-
-    # ---- reading data ------------------------------------------------------------------------
-
-    def _view(self, dtype: np.dtype) -> np.ndarray:
-        v = self._views.get(dtype)
-        if v is None:
-            assert self._mm is not None
-            v = self._views[dtype] = np.frombuffer(self._mm, dtype=dtype,
-                                                   count=len(self._mm) // dtype.itemsize)
-        return v
-
-    def gather(self, col: TensorColumn, idx: np.ndarray, width: int) -> np.ndarray:
-        """Elements ``idx`` of ``col`` (all ``width`` values, one dtype) → (n, width) array.
-
-        Fast path: rows at a constant file stride are copied through one strided view; other
-        wide rows by slices, narrow rows by one vectorised fancy index per chunk. File pages are
-        released after each chunk, so the resident set does not grow with the file."""
-        n = len(idx)
-        if n == 0:
-            return np.zeros((0, width), np.float32)
-        if not self.fast:
-            assert col.items is not None
-            return torch.stack([col.items[i].reshape(-1) for i in idx.tolist()]).numpy()
-        dtype = col.dtypes[int(col.dtype_code[idx[0]])]
-        assert self._mm is not None and col.byte is not None and col.estride is not None
-        start, es = col.byte[idx], col.estride[idx]
-        out = np.empty((n, width), dtype=dtype)
-        isz = dtype.itemsize
-        if (start % isz).any():  # unaligned records (not written by torch.save): bytes
-            raw = np.frombuffer(self._mm, np.uint8)
-            cols = (np.arange(width)[None, :] * es[:, None] * isz)[..., None] + np.arange(isz)
-            for a in range(0, n, max(1, GATHER_VALUES // (width * isz))):
-                b = min(n, a + max(1, GATHER_VALUES // (width * isz)))
-                out.view(np.uint8).reshape(n, width * isz)[a:b] = \
-                    raw[start[a:b, None, None] + cols[a:b]].reshape(b - a, -1)
-            return out
-        view = self._view(dtype)
-        first = start // isz
-        # rows per chunk: bounded by the index size and by the pages touched between releases
-        step = max(1, min(GATHER_VALUES // max(width, 1), GATHER_ROWS))
-        contiguous = bool((es == 1).all())
-        for a in range(0, n, step):
-            b = min(n, a + step)
-            f = first[a:b]
-            d = np.diff(f)
-            if contiguous and width >= 64 and len(d) and (d == d[0]).all() and d[0] >= width:
-                out[a:b] = np.lib.stride_tricks.as_strided(
-                    view[f[0]:], shape=(b - a, width), strides=(int(d[0]) * isz, isz))
-            elif contiguous and width >= 64:
-                for k, s in enumerate(f.tolist(), start=a):
-                    out[k] = view[s:s + width]
-            else:
-                out[a:b] = view[f[:, None] + np.arange(width)[None, :] * es[a:b, None]]
-            self.release()
-        return out
-
-    def gather_f32(self, col: TensorColumn, idx: np.ndarray, width: int, *,
-                   free: bool = False) -> tuple[np.ndarray, int]:
-        """:meth:`gather` for mixed dtypes → ((n, width) float32, rows that were cast).
-
-        ``free``: drop the fallback's torch tensors once read (bounds memory)."""
-        codes = col.dtype_code[idx]
-        if (codes == codes[0]).all() if len(codes) else True:
-            out = self.gather(col, idx, width)
-            cast = 0 if out.dtype == _F4 else len(idx)
-            out = out.astype(np.float32, copy=False)
-        else:
-            out = np.empty((len(idx), width), np.float32)
-            cast = 0
-            for c in np.unique(codes).tolist():
-                m = codes == c
-                out[m] = self.gather(col, idx[m], width)
-                cast += 0 if col.dtypes[c] == _F4 else int(m.sum())
-        if free and col.items is not None:
-            for i in idx.tolist():
-                col.items[i] = None
-        return out, cast
-
-    def release(self) -> None:
-        """Drop the file pages this process touched (they stay in the page cache)."""
-        if self._mm is not None and hasattr(mmap, "MADV_DONTNEED"):
-            self._mm.madvise(mmap.MADV_DONTNEED)
-
-    def close(self) -> None:
-        self._views.clear()
-        self._reader = None
-        if self._mm is not None:
-            try:
-                self._mm.close()
-            except BufferError:  # a gathered view still refers to it; freed with it
-                pass
-            self._mm = None
-
-
-def _u16(b: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    return b[pos].astype(np.int64) | (b[pos + 1].astype(np.int64) << 8)
-
-
-def _u32(b: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    return _u16(b, pos) | (_u16(b, pos + 2) << 16)
-
-
-def _strings(b: np.ndarray, start: np.ndarray, length: np.ndarray) -> list[str]:
-    """Byte ranges of ``b`` → strings, gathered in one vectorised copy ("\n"-joined, split)."""
-    if not len(start):
-        return []
-    ends = np.cumsum(length + 1)
-    out = np.full(int(ends[-1]), ord("\n"), np.uint8)
-    begin = np.repeat(ends - length - 1, length)
-    dst = begin + np.arange(int(length.sum())) - np.repeat(
-        np.concatenate([[0], np.cumsum(length)[:-1]]), length)
-    out[dst] = b[np.repeat(start, length) + (dst - begin)]
-    return bytes(out[:-1]).decode("utf-8", "replace").split("\n")
-
-
-@dataclass(frozen=True)
-class ZipIndex:
-    """The records of a torch zip file: ``data/<int>`` storage records by integer key."""
-
-    lut: np.ndarray       # (max key + 1,) record number of storage key k, -1 if none
-    data: np.ndarray      # (R,) file offset of each record's data
-    size: np.ndarray      # (R,) bytes
-
-
-def zip_index(mm: mmap.mmap) -> ZipIndex | None:
-    """Parse a zip's central directory vectorised (a torch file holds one record per tensor
-    storage: 10⁵–10⁶ of them; asking the zip reader per record costs seconds).
-
-    Returns None for anything but plain stored (uncompressed) entries below 4 GiB, storage
-    records not named ``<archive>/data/<int>``, or a directory that does not chain up exactly;
-    callers then ask the zip reader per record."""
-    buf = np.frombuffer(mm, np.uint8)
-    e = mm.rfind(b"PK\x05\x06", max(0, len(mm) - 65536 - 22))
-    if e < 0:
-        return None
-    _, _, _, _, total, cd_size, cd_off, _ = struct.unpack_from("<IHHHHIIH", mm, e)
-    if total == 0xFFFF or cd_off == 0xFFFFFFFF or cd_size == 0xFFFFFFFF:  # zip64 end record
-        loc = e - 20
-        if loc < 0 or mm[loc:loc + 4] != b"PK\x06\x07":
-            return None
-        (z64,) = struct.unpack_from("<Q", mm, loc + 8)
-        if mm[z64:z64 + 4] != b"PK\x06\x06":
-            return None
-        total, cd_size, cd_off = struct.unpack_from("<QQQ", mm, z64 + 32)
-    cd = buf[cd_off:cd_off + cd_size]
-    if len(cd) < 46:
-        return None
-    p = np.flatnonzero((cd[:-3] == 0x50) & (cd[1:-2] == 0x4B) & (cd[2:-1] == 1) & (cd[3:] == 2))
-    p = p[p + 46 <= len(cd)]
-    name_len = _u16(cd, p + 28)
-    nxt = p + 46 + name_len + _u16(cd, p + 30) + _u16(cd, p + 32)
-    if (len(p) != total or not len(p) or p[0] != 0 or nxt[-1] != len(cd)
-            or not (nxt[:-1] == p[1:]).all()):
-        return None  # a signature inside a name or extra field: not the plain layout
-    method, size, local = _u16(cd, p + 10), _u32(cd, p + 20), _u32(cd, p + 42)
-    if method.any() or (size == 0xFFFFFFFF).any() or (local == 0xFFFFFFFF).any():
-        return None
-    # data offset = after the local header's name and extra field; reading them touches one
-    # page per record, so release the pages every 32k records (RSS would grow by the file)
-    data = np.empty_like(local)
-    for a in range(0, len(local), 1 << 15):
-        h = local[a:a + (1 << 15)]
-        data[a:a + len(h)] = h + 30 + _u16(buf, h + 26) + _u16(buf, h + 28)
-        if hasattr(mmap, "MADV_DONTNEED"):
-            mm.madvise(mmap.MADV_DONTNEED)
-    # storage records: "<archive>/data/<int>"; the archive folder is the first name's
-    start = p + 46
-    first = bytes(cd[start[0]:start[0] + name_len[0]])
-    if b"/" not in first:
-        return None
-    tag = np.frombuffer(first[:first.index(b"/") + 1] + b"data/", np.uint8)
-    ok = name_len > len(tag)
-    ok[ok] = (cd[start[ok, None] + np.arange(len(tag))] == tag).all(axis=1)
-    rec = np.flatnonzero(ok)
-    # decimal keys straight from the bytes: (R, width) digit matrix, right-aligned
-    n_dig = name_len[rec] - len(tag)
-    width = int(n_dig.max(initial=1))
-    if width > 15:
-        return None
-    col = np.arange(width) - (width - n_dig)[:, None]          # digit index, < 0 = padding
-    dig = cd[start[rec, None] + len(tag) + np.maximum(col, 0)].astype(np.int64) - ord("0")
-    if ((col >= 0) & ((dig < 0) | (dig > 9))).any():
-        return None
-    keys = (np.where(col >= 0, dig, 0) * 10 ** np.arange(width - 1, -1, -1)).sum(axis=1)
-    lut = np.full(int(keys.max(initial=-1)) + 1, -1, np.int64)
-    lut[keys] = rec
-    return ZipIndex(lut, data, size)
-
-
-def _layout_info(size: tuple, stride: tuple) -> tuple[int, int, int]:
-    """(numel, element stride if usable else 0, extent in elements) of a tensor layout:
-    1-D tensors may be strided; others must be contiguous (stride 1 for size-1 dims aside)."""
-    numel = math.prod(size)
-    if numel == 0:
-        return 0, 1, 0
-    if len(size) == 1:
-        return numel, stride[0] if stride[0] > 0 else 0, (size[0] - 1) * max(stride[0], 0) + 1
-    expect, s = [], 1
-    for d in reversed(size):
-        expect.append(s)
-        s *= d
-    contiguous = all(d == 1 or a == b for d, a, b in zip(size, stride, reversed(expect)))
-    return numel, 1 if contiguous else 0, numel
-
-
-def _plain(x: Any, depth: int = 0) -> Any:
-    """A JSON-able copy of a source ``info`` value (tensors summarised)."""
-    if isinstance(x, (str, int, float, bool)) or x is None:
-        return x if not (isinstance(x, float) and not math.isfinite(x)) else str(x)
-    if isinstance(x, dict) and depth < 6:
-        return {str(k): _plain(v, depth + 1) for k, v in x.items()}
-    if isinstance(x, (list, tuple)) and depth < 6:
-        return [_plain(v, depth + 1) for v in x]
-    if type(x) is _Ref:
-        return f"<tensor {list(x.size)}>"
-    if isinstance(x, torch.Tensor):
-        return f"<tensor {list(x.shape)} {x.dtype}>"
-    return repr(x)[:200]
-
-
-# =========================================================================== unpacking
-
-
-_MALFORMED, _UNKNOWN, _LENGTH, _NONFINITE, _LIMITS, _ROTATION = (
-    REJECT_REASONS.index(r) + 1 for r in ("malformed_row", "unknown_robot", "wrong_length",
-                                          "non_finite", "out_of_limits", "bad_rotation"))
-
-
-@dataclass
-class Rows:
-    """The ``metadata`` tuples of a file, unpacked into (N,) arrays and tensor columns.
-
-    Malformed rows have ``q_len = -1`` and a ``detail``; ``robot``/``obj`` codes index
-    ``robots``/``objects`` (code 0 = ``""``, for rows without a readable name)."""
-
-    n: int
-    arity: np.ndarray            # (N,) int64
-    robot: np.ndarray            # (N,) int64 codes into robots
-    obj: np.ndarray              # (N,) int64 codes into objects
-    q_len: np.ndarray            # (N,) int64 q numel, -1 where malformed
-    robots: list[str]
-    objects: list[str]
-    q: TensorColumn
-    cmap: TensorColumn | None    # 4-tuple rows' contact maps
-    cmap_shape: tuple[int, ...] | None
-    detail: dict[int, str]       # malformed rows → why
-
-
-def _names(col: list, n: int) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """A column of names → (codes with 0 = not a str, names with names[0] = "", (N,) is-str)."""
-    is_str = np.fromiter((type(x) is str for x in col), bool, n) \
-        if set(map(type, col)) != {str} else np.ones(n, bool)
-    vals = col if is_str.all() else [x if type(x) is str else "" for x in col]
-    codes, names = _codes(vals, first=("",))
-    return codes, names, is_str
-
-
-def unpack_rows(tf: TorchFile, rows: list | tuple) -> Rows:
-    """Check and unpack every ``metadata`` tuple.
-
-    A row is ``(q, object, robot)`` or ``(cmap, q, object, robot)`` with q a 1-D float tensor,
-    names ``str`` and cmap a float tensor whose shape is the same in every row. A file whose
-    rows are all tuples of one arity is split column-wise in C (``zip``); only mixed files take
-    a per-row loop."""
-    n = len(rows)
-    detail: dict[int, str] = {}
-    kinds = set(map(type, rows))
-    arities = set(map(len, rows)) if kinds <= {tuple, list} else set()
-    if n and kinds <= {tuple, list} and len(arities) == 1 and arities <= {3, 4}:
-        k = arities.pop()
-        cols = [list(map(itemgetter(j), rows)) for j in range(k)]
-        arity = np.full(n, k, np.int64)
-        cm_col = cols[0] if k == 4 else None
-        q_col, o_col, r_col = cols[k - 3:]
-    else:
-        arity = np.zeros(n, np.int64)
-        q_col, o_col, r_col = [None] * n, [None] * n, [None] * n
-        cm_col = [None] * n
-        for i, row in enumerate(rows):
-            if type(row) is not tuple and type(row) is not list:
-                detail[i] = f"a {type(row).__name__}, not a tuple"
-                continue
-            arity[i] = len(row)
-            if len(row) == 3:
-                q_col[i], o_col[i], r_col[i] = row
-            elif len(row) == 4:
-                cm_col[i], q_col[i], o_col[i], r_col[i] = row
-            else:
-                detail[i] = (f"a {len(row)}-tuple; rows are (q, object, robot) or "
-                             "(cmap, q, object, robot)")
-        if not (arity == 4).any():
-            cm_col = None
-    robot, robots, r_ok = _names(r_col, n)
-    obj, objects, o_ok = _names(o_col, n)
-    for i in np.flatnonzero(~(r_ok & o_ok)).tolist():
-        detail.setdefault(i, "object and robot names must be strings")
-    q = tf.column(q_col)
-    ndim1 = np.array([len(s) == 1 for s in q.shapes] + [False], bool)[q.shape_code]
-    for i in np.flatnonzero(q.ok & ~ndim1).tolist():
-        detail.setdefault(i, f"q has shape {list(q.shapes[q.shape_code[i]])}; expected a 1-D "
-                             "float tensor")
-    for i, w in q.why.items():
-        detail.setdefault(i, f"q: {w}")
-    cmap, cmap_shape = None, None
-    if cm_col is not None:
-        cmap = tf.column(cm_col)
-        four = arity == 4
-        for i, w in cmap.why.items():
-            if four[i]:
-                detail.setdefault(i, f"contact map: {w}")
-        good = four & cmap.ok
-        if good.any():
-            counts = np.bincount(cmap.shape_code[good])
-            modal = int(counts.argmax())
-            cmap_shape = cmap.shapes[modal]
-            for i in np.flatnonzero(good & (cmap.shape_code != modal)).tolist():
-                detail.setdefault(i, f"contact map of shape {list(cmap.shapes[cmap.shape_code[i]])}"
-                                     f"; the file's maps are {list(cmap_shape)}")
-    q_len = np.where(q.ok & ndim1, q.numel, -1)
-    if detail:
-        q_len[list(detail)] = -1
-    return Rows(n, arity, robot, obj, q_len, robots, objects, q, cmap, cmap_shape, detail)
-
-
-# =========================================================================== import
 
 
 @dataclass
@@ -788,7 +206,7 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
                          fix="pass a file with grasps")
     reason = np.zeros(n, np.int8)
     detail: dict[int, str] = dict(rows.detail)
-    reason[list(rows.detail)] = _MALFORMED
+    reason[list(rows.detail)] = REASON_MALFORMED
 
     # ---- robot → hand ------------------------------------------------------------------------
     robot_hand: list[str | None] = []
@@ -800,7 +218,7 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
     J = np.array([len(hands[h].attrs["joint_names"]) if h else -1 for h in robot_hand],
                  dtype=np.int64)
     unknown = (reason == 0) & (J[rows.robot] < 0)
-    reason[unknown] = _UNKNOWN
+    reason[unknown] = REASON_UNKNOWN
     unknown_names = Counter(rows.robots[c] for c in rows.robot[unknown].tolist())
     for i in np.flatnonzero(unknown).tolist():
         detail[i] = f"robot {rows.robots[rows.robot[i]]!r} has no hand"
@@ -835,11 +253,11 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
     for i in np.flatnonzero(bad_len).tolist():
         c = int(rows.robot[i])
         if rows.arity[i] != layout.arity:
-            reason[i] = _MALFORMED
+            reason[i] = REASON_MALFORMED
             detail[i] = (f"a {rows.arity[i]}-tuple in a {layout.name} file "
                          f"({layout.arity}-tuples)")
         else:
-            reason[i] = _LENGTH
+            reason[i] = REASON_LENGTH
             detail[i] = (f"q has {rows.q_len[i]} values; robot {rows.robots[c]!r} (hand "
                          f"{robot_hand[c]}) needs {layout.length(int(J[c]))} in a "
                          f"{layout.name} file")
@@ -895,9 +313,12 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
         qv[offsets[p][:, None] + np.arange(g["joints"].shape[1])] = g["joints"]
     del groups
     obj_code = rows.obj[sel]
-    ids, keys = grasp_digests(np.array(hand_names, dtype=object)[hand_code],
-                              np.array(rows.objects, dtype=object)[obj_code], t, quat, qv,
-                              offsets)
+
+    def digests() -> tuple[list[str], np.ndarray]:
+        return grasp_digests(np.array(hand_names, dtype=object)[hand_code],
+                             np.array(rows.objects, dtype=object)[obj_code], t, quat, qv,
+                             offsets)
+
     # split of every object name: codes into SPLITS
     split_of_obj = np.array([SPLITS.index(split.get(o, "unassigned") if split else "unassigned")
                              for o in rows.objects], np.int64)
@@ -915,13 +336,28 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
 
     keep = np.ones(M0, bool)
     n_maps = 0
-    if layout.has_contact_map and M0:
-        # the sidecar is published right after the Parquet that names it (both atomic)
+    if not M0:
+        _nothing_imported(reason, detail, path)
+    if layout.has_contact_map:
+        # the sidecar is published right after the Parquet that names it (both atomic); the
+        # maps stream (I/O and numpy copies, GIL released) while the ids are hashed
         with atomic_path(cmap_path) as tmp:
-            keep = _stream_contact_maps(tf, rows, sel, keys, tmp, out.name, reason, detail)
+            with ThreadPoolExecutor(max_workers=1) as pool:
+                streaming = pool.submit(_stream_contact_maps, tf, rows, sel, tmp, out.name,
+                                        reason, detail)
+                ids, keys = digests()
+                keep = streaming.result()
             n_maps = int(keep.sum())
-            write(keep, cmap_path.name if n_maps else None)
+            if not n_maps:
+                _nothing_imported(reason, detail, path)
+            g = zarr.open_group(str(tmp), mode="r+")
+            g.create_array("grasp_key", data=keys[keep].astype(np.uint64),
+                           chunks=(max(n_maps, 1),))
+            validate_group({k: g[k] for k in g.array_keys()}, dict(g.attrs), CMAP_STORE,
+                           path=cmap_path)
+            write(keep, cmap_path.name)
     else:
+        ids, keys = digests()
         write(keep, None)
     if not n_maps:
         if cmap_path.exists():  # outputs are rewritten completely: no stale sidecar
@@ -957,6 +393,16 @@ def _import_rows(tf: TorchFile, rows: Rows, info: Any, *, path: Path, hands_stor
                         time.perf_counter() - t0, tf.fast)
 
 
+def _nothing_imported(reason: np.ndarray, detail: dict[int, str], path: Path) -> None:
+    """Every row was rejected: the file is unusable (InputError, nothing written)."""
+    counts = Counter(REJECT_REASONS[r - 1] for r in reason[reason > 0].tolist())
+    first = int(np.flatnonzero(reason > 0)[0])
+    raise InputError(f"no row can be imported ({', '.join(f'{k} {v}' for k, v in counts.items())};"
+                     f" row {first}: {detail.get(first, '')})", path=path,
+                     fix="check that the file, --format and --hand-map match the hands the data "
+                         "was made with")
+
+
 def _check_group(qfull: np.ndarray, idx: np.ndarray, layout: Layout, sh: StoredHand,
                  names: list[str], tolerance: float, reason: np.ndarray, detail: dict[int, str],
                  stats: HandStats, rot_off: list) -> dict[str, Any] | None:
@@ -965,21 +411,22 @@ def _check_group(qfull: np.ndarray, idx: np.ndarray, layout: Layout, sh: StoredH
     t, rot, joints = split_vectors(qfull, layout)
     bad = ~np.isfinite(qfull).all(axis=1)
     for i in idx[bad].tolist():
-        reason[i], detail[i] = _NONFINITE, "q holds NaN or inf"
+        reason[i], detail[i] = REASON_NONFINITE, "q holds NaN or inf"
     ok = ~bad
     R = np.zeros((len(idx), 3, 3))
     if layout.rotation == "rot6d":
         rep = rot6d_report(rot)
         degenerate = ok & rep.bad
         for k in np.flatnonzero(degenerate).tolist():
-            reason[idx[k]] = _ROTATION
+            reason[idx[k]] = REASON_ROTATION
             detail[idx[k]] = (f"rot6d {np.round(rot[k].astype(float), 6).tolist()} has a zero or "
                               "two parallel columns")
         ok &= ~degenerate
     R[ok] = rotation_to_matrix(rot[ok], layout.rotation)
     notrot = ok & not_rotation(R)
     for k in np.flatnonzero(notrot).tolist():
-        reason[idx[k]], detail[idx[k]] = _ROTATION, "the root rotation does not decode to a rotation"
+        reason[idx[k]] = REASON_ROTATION
+        detail[idx[k]] = "the root rotation does not decode to a rotation"
     ok &= ~notrot
     lo, hi = sh.arrays["joint_lower"], sh.arrays["joint_upper"]
     checked = np.array([ty != "continuous" for ty in sh.attrs["joint_types"]], dtype=np.float64)
@@ -987,7 +434,7 @@ def _check_group(qfull: np.ndarray, idx: np.ndarray, layout: Layout, sh: StoredH
     beyond = ok & (ex > tolerance).any(axis=1)
     for k in np.flatnonzero(beyond).tolist():
         j = int(ex[k].argmax())
-        reason[idx[k]] = _LIMITS
+        reason[idx[k]] = REASON_LIMITS
         detail[idx[k]] = (f"{names[j]} = {float(joints[k, j]):.6g} is outside "
                           f"[{lo[j]:.6g}, {hi[j]:.6g}] by {ex[k, j]:.3g} (tolerance "
                           f"{tolerance:g})")
@@ -1014,11 +461,12 @@ def _check_group(qfull: np.ndarray, idx: np.ndarray, layout: Layout, sh: StoredH
             "joints": joints[ok]}
 
 
-def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.ndarray,
-                         store: Path, grasps_name: str, reason: np.ndarray,
+def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, store: Path,
+                         grasps_name: str, reason: np.ndarray,
                          detail: dict[int, str]) -> np.ndarray:
-    """Write the contact maps of rows ``sel`` (source order) to a Zarr group at ``store``,
-    chunk by chunk (memory stays bounded); rows whose map holds NaN/inf are rejected instead.
+    """Write the contact maps of rows ``sel`` (source order) to a Zarr group at ``store``
+    (arrays ``cmap`` (M, P) and ``row`` (M,); the caller adds ``grasp_key``), chunk by chunk
+    (memory stays bounded); rows whose map holds NaN/inf are rejected instead.
 
     Returns:
         (len(sel),) bool: the row kept (its map is row ``keep[:i].sum()`` of the store).
@@ -1030,47 +478,78 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, keys: np.nd
     arr = g.create_array("cmap", shape=(max(len(sel), 1), P), dtype="float32",
                          chunks=(CMAP_CHUNK, P), compressors=None)
     keep = np.ones(len(sel), bool)
-    buf = np.empty((CMAP_CHUNK, P), np.float32)
-    filled, written = 0, 0
+    ready: list[np.ndarray] = []      # gathered maps not yet written, in order
+    n_ready, written = 0, 0
+    raw = _raw_chunk_writer(arr)
 
     def flush(block: np.ndarray, at: int) -> None:
-        arr[at:at + len(block)] = block
+        if raw is not None and len(block) == CMAP_CHUNK and at % CMAP_CHUNK == 0:
+            raw(at // CMAP_CHUNK, block)
+        else:
+            arr[at:at + len(block)] = block
 
+    # two buffers, alternately filled and written (a chunk is written while the next is read)
+    bufs = [np.empty((min(CMAP_CHUNK, len(sel)), P), np.float32) for _ in range(2)]
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = None
         for a in range(0, len(sel), CMAP_CHUNK):
             src = sel[a:a + CMAP_CHUNK]
-            block, _ = tf.gather_f32(rows.cmap, src, P, free=True)
-            fin = np.isfinite(block).all(axis=1)
-            for k in np.flatnonzero(~fin).tolist():
-                reason[src[k]], detail[int(src[k])] = _NONFINITE, "contact map holds NaN or inf"
-            keep[a:a + len(src)] = fin
-            good = block[fin] if not fin.all() else block
-            while len(good):
-                take = min(CMAP_CHUNK - filled, len(good))
-                buf[filled:filled + take] = good[:take]
-                good = good[take:]
-                filled += take
-                if filled == CMAP_CHUNK:
-                    if pending is not None:
-                        pending.result()
-                    pending = pool.submit(flush, buf.copy(), written)
-                    written += filled
-                    filled = 0
+            block, _ = tf.gather_f32(rows.cmap, src, P, free=True,
+                                     out=bufs[(a // CMAP_CHUNK) % 2])
+            # a row sum is finite when every value is; rows whose float32 sum is not (NaN,
+            # inf, or an overflow of huge finite values) are checked value by value
+            fin = np.isfinite(np.add.reduce(block, axis=1))
+            if not fin.all():
+                fin[~fin] = np.isfinite(block[~fin]).all(axis=1)
+            if not fin.all():
+                for k in np.flatnonzero(~fin).tolist():
+                    reason[src[k]] = REASON_NONFINITE
+                    detail[int(src[k])] = "contact map holds NaN or inf"
+                keep[a:a + len(src)] = fin
+                block = block[fin]
+            ready.append(block)
+            n_ready += len(block)
+            last = a + CMAP_CHUNK >= len(sel)
+            while n_ready >= CMAP_CHUNK or (last and n_ready):
+                take = min(CMAP_CHUNK, n_ready)
+                if len(ready[0]) == take:        # the usual case: no copy
+                    chunk = ready.pop(0)
+                else:
+                    joined = np.concatenate(ready)
+                    chunk, rest = joined[:take], joined[take:]
+                    ready = [rest] if len(rest) else []
+                if pending is not None:
+                    pending.result()
+                pending = pool.submit(flush, chunk, written)
+                written += take
+                n_ready -= take
         if pending is not None:
             pending.result()
-    if filled:
-        flush(buf[:filled], written)
-        written += filled
     arr.resize((written, P))
-    kept = np.flatnonzero(keep)
     g.create_array("row", data=np.arange(written, dtype=np.int64), chunks=(max(written, 1),))
-    g.create_array("grasp_key", data=keys[kept].astype(np.uint64), chunks=(max(written, 1),))
-    attrs = {"schema": CMAP_STORE.kind, "schema_version": CMAP_STORE.version,
-             "grasps": grasps_name, "point_shape": list(shape)}
-    g.attrs.update(attrs)
-    validate_group({k: g[k] for k in g.array_keys()}, attrs, CMAP_STORE, path=store)
+    g.attrs.update({"schema": CMAP_STORE.kind, "schema_version": CMAP_STORE.version,
+                    "grasps": grasps_name, "point_shape": list(shape)})
     return keep
+
+
+def _raw_chunk_writer(arr: zarr.Array) -> Callable[[int, np.ndarray], None] | None:
+    """A writer of whole (CMAP_CHUNK, P) chunks straight to the store, for an array whose codec
+    chain is only little-endian ``bytes`` (a chunk's stored form is then its C-order bytes):
+    3× faster than ``arr[a:b] = block`` for 64 MB chunks (measured 27 vs 93 ms), which copies
+    through the codec pipeline. None when the array is encoded any other way."""
+    codecs = arr.metadata.codecs
+    if (sys.byteorder != "little" or len(codecs) != 1 or not isinstance(codecs[0], BytesCodec)
+            or codecs[0].endian not in (Endian.little, None)):
+        return None
+    store, prefix = arr.store_path.store, arr.store_path.path
+    proto = default_buffer_prototype().buffer
+
+    def write(i: int, block: np.ndarray) -> None:
+        block = np.ascontiguousarray(block, dtype="<f4")
+        key = f"{prefix}/{arr.metadata.encode_chunk_key((i, 0))}"
+        asyncio.run(store.set(key, proto.from_array_like(block.view(np.uint8).reshape(-1))))
+
+    return write
 
 
 def _take(names: list[str] | tuple[str, ...], codes: np.ndarray) -> pa.Array:
@@ -1130,9 +609,9 @@ def _write_tables(*, rows: Rows, reason: np.ndarray, detail: dict[int, str], sel
                       "root_link": hands[h].attrs["root_link"]} for h in used}
     src_meta: dict[str, Any] = {"path": source, "format": layout.name, "rows": int(rows.n)}
     if isinstance(info, dict) and "cmap_func" in info:
-        src_meta["cmap_func"] = _plain(info["cmap_func"])
+        src_meta["cmap_func"] = to_plain(info["cmap_func"])
     if info is not None:
-        src_meta["info"] = _plain(info)
+        src_meta["info"] = to_plain(info)
     write_grasps(table, out, hands_meta, extra={"contact_maps": contact_maps,
                                                 "sources": [src_meta]})
 
@@ -1315,8 +794,7 @@ def import_grasps(
             help="joint-limit tolerance, rad or m; beyond it a row is rejected "
                  "[params: grasps.tolerance]")] = None,
 ) -> None:
-    """Import a CMapDataset / CMapDataset_filtered / MultiDex torch file into a grasps Parquet
-    (+ rejects, + contact maps for 4-tuple files)."""
+    """CMapDataset / CMapDataset_filtered / MultiDex torch file → grasps Parquet + rejects."""
     root, params = context()
     src = user_path(source, root)
     store_p = resolve_path(store, params, "hands.store", root)
@@ -1328,6 +806,9 @@ def import_grasps(
     if fmt not in ("auto",) + VARIANTS:
         raise ParamsError(f"unknown format {fmt!r}", fix=f"use auto, {FORMAT_HELP}")
     mapping = dict(param(params, "grasps.hand_map", dict, root=root))
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in mapping.items()):
+        raise ParamsError("grasps.hand_map must map robot names to hand names (strings)",
+                          path=root / "params.yaml", fix="write grasps.hand_map: {ROBOT: HAND}")
     mapping.update(parse_pairs(hand_map, "ROBOT=HAND"))
     split_p: Path | None
     if split is not None:
@@ -1358,7 +839,7 @@ def export_grasps(
             help="HAND=ROBOT: robot name to write for a hand (repeatable) "
                  "[default: the robot name of the source]")] = None,
 ) -> None:
-    """Write grasps back as a CMap-style torch file ({'info', 'metadata'} of tuples)."""
+    """Grasps Parquet → CMap-style torch file ({'info', 'metadata'}), bit-exact round trip."""
     root, _ = context()
     rep = export_file(user_path(grasps, root), target=format, out=user_path(out, root),
                       hand_map=parse_pairs(hand_map, "HAND=ROBOT"))
@@ -1374,8 +855,7 @@ def export_grasps(
 def validate(file: Annotated[Path, typer.Argument(help="grasps Parquet")],
              store: Annotated[Optional[Path], typer.Option(
                  help="hands store [params: hands.store]")] = None) -> None:
-    """Re-derive every invariant of a grasps file against the hands store; exit 2 on the first
-    violation."""
+    """Re-derive every invariant of a grasps file against the hands store (exit 2 if broken)."""
     root, params = context()
     store_p = resolve_path(store, params, "hands.store", root)
     p = user_path(file, root)
