@@ -62,9 +62,18 @@ def _pack(parts: list[tuple[np.ndarray, np.ndarray]]) -> ConvexParts:
     return ConvexParts(np.concatenate(vs), np.concatenate(fs), np.array(offs, dtype=np.int64))
 
 
+def _require(module: str):
+    try:
+        return __import__(module)
+    except ImportError:
+        raise InputError(f"convex decomposition needs the {module!r} package, which is not "
+                         "installed", fix=f"pip install {module} (or reinstall somo-data)") \
+            from None
+
+
 def _run(mesh: trimesh.Trimesh, p: DecompositionParams) -> list[tuple[np.ndarray, np.ndarray]]:
     if p.method == "coacd":
-        import coacd
+        coacd = _require("coacd")
         coacd.set_log_level("error")
         parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=p.threshold,
                                 max_convex_hull=p.max_parts,
@@ -73,7 +82,7 @@ def _run(mesh: trimesh.Trimesh, p: DecompositionParams) -> list[tuple[np.ndarray
                                 seed=p.seed)
         return [(np.asarray(v), np.asarray(f)) for v, f in parts]
     if p.method == "vhacd":
-        import vhacdx
+        vhacdx = _require("vhacdx")
         return [(np.asarray(v), np.asarray(f)) for v, f in vhacdx.compute_vhacd(
             mesh.vertices, mesh.faces.astype(np.uint32), maxConvexHulls=p.max_parts)]
     raise InputError(f"unknown decomposition method {p.method!r}", fix=f"use one of {METHODS}")
