@@ -24,12 +24,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.errors import URDFError
 from pipeline.hand_folder import HandSource, content_hash, locate
 from pipeline.urdf_model import Joint, RobotSpec, parse_urdf, subtree, to_urdf_string
+
+if TYPE_CHECKING:
+    from pipeline.kinematics import KinematicSpec
 
 # Range used where a joint has none (continuous joints): one turn, radians.
 CONTINUOUS_RANGE = (-math.pi, math.pi)
@@ -101,7 +105,7 @@ class HandModel:
                 A[i, dof.index(n)] = 1.0
         return A, b
 
-    def kinematic_spec(self) -> "KinematicSpec":
+    def kinematic_spec(self) -> KinematicSpec:
         """What :class:`~pipeline.kinematics.HandKinematics` needs."""
         from pipeline.kinematics import KinematicSpec
         lo, hi = self.finite_limits()

@@ -28,7 +28,6 @@ import pytorch_kinematics as pk
 import torch
 import typer
 import yaml
-from lxml import etree
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
@@ -40,6 +39,7 @@ from pipeline.hands_store import read_hand, write_hands
 from pipeline.kinematics import HandKinematics
 from schemas.grasps import META_KEY, read_grasps, read_rejects
 from stages import grasps as stage
+from reference_urdf import original_urdf_fixed
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
@@ -90,31 +90,6 @@ def assert_one_error(result, name: str) -> str:
     assert len(lines) == 1, repr(result.stderr)
     assert lines[0].startswith("error: ") and name in lines[0] and " — " in lines[0], lines[0]
     return lines[0]
-
-
-def original_urdf_fixed(path: Path) -> bytes:
-    """The shipped URDF with its documented defects fixed (assets.md §2; the approach of
-    ``test_kinematics.original_urdf_fixed``, independent of pipeline.urdf_model): cut after the
-    first ``</robot>``, drop shapes without ``<geometry>``, drop the extra fixed-welded root."""
-    text = open(path, encoding="utf-8").read()
-    root = etree.fromstring(text[:text.index("</robot>") + len("</robot>")].encode())
-    for tag in ("visual", "collision"):
-        for el in root.iter(tag):
-            if el.find("geometry") is None:
-                el.getparent().remove(el)
-    parents: dict[str, list] = {}
-    for j in root.findall("joint"):
-        parents.setdefault(j.find("child").get("link"), []).append(j)
-    for js in parents.values():
-        if len(js) > 1:
-            for j in js:
-                if j.get("type") == "fixed":
-                    anchor = j.find("parent").get("link")
-                    root.remove(j)
-                    for el in root.findall("link"):
-                        if el.get("name") == anchor:
-                            root.remove(el)
-    return etree.tostring(root)
 
 
 def rot6d_decode(d6: np.ndarray) -> np.ndarray:

@@ -5,8 +5,6 @@ pytorch_kinematics on the original URDF, scipy). Seeded, no mocks."""
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from functools import lru_cache
 
 import numpy as np
@@ -25,6 +23,7 @@ from pipeline.kinematics import HandKinematics
 from pipeline.mesh_paths import MeshResolver
 from pipeline.prior import PriorConfig, sample_prior, sample_root_rotations
 from pipeline.urdf_model import to_urdf_string
+from reference_urdf import original_urdf_fixed
 
 HANDS = ["cmap_allegro", "cmap_barrett", "cmap_ezgripper", "cmap_robotiq_3finger",
          "cmap_shadowhand", "allegro", "barrett", "shadow"]
@@ -88,32 +87,6 @@ def random_rigid(n: int, seed: int) -> torch.Tensor:
     T[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
     T[:, :3, 3] = np.random.default_rng(seed).normal(scale=0.3, size=(n, 3))
     return torch.as_tensor(T)
-
-
-def original_urdf_fixed(path) -> bytes:
-    """The shipped URDF with the documented defects fixed by hand (assets.md §2, fixes 1-3),
-    independently of pipeline.urdf_model: cut after the first ``</robot>``, drop shapes without
-    ``<geometry>``, drop the ezgripper's extra ``world`` root and its joint ``fixed``."""
-    text = open(path, encoding="utf-8").read()
-    end = text.index("</robot>") + len("</robot>")
-    root = etree.fromstring(text[:end].encode())
-    for tag in ("visual", "collision"):
-        for el in root.iter(tag):
-            if el.find("geometry") is None:
-                el.getparent().remove(el)
-    parents = {}
-    for j in root.findall("joint"):
-        parents.setdefault(j.find("child").get("link"), []).append(j)
-    for child, js in parents.items():
-        if len(js) > 1:  # two parents: drop the fixed weld from the empty anchor link
-            for j in js:
-                if j.get("type") == "fixed":
-                    anchor = j.find("parent").get("link")
-                    root.remove(j)
-                    for l in root.findall("link"):
-                        if l.get("name") == anchor:
-                            root.remove(l)
-    return etree.tostring(root)
 
 
 # --------------------------------------------------------------------------- counts

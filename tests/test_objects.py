@@ -19,7 +19,7 @@ from pipeline.object_generator import default_objects, write_object
 from pipeline.object_geometry import load_object_mesh, surface_sample
 from pipeline.object_record import compute_object_record
 from pipeline.object_sdf import SDFGrid, build_sdf_grid
-from pipeline.objects_store import open_objects_store, read_object as read_stored, write_objects
+from pipeline.objects_store import open_objects_store, read_object as read_stored
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "assets" / "objects"
