@@ -12,15 +12,12 @@ about 10× faster on 10⁵ small tensors).
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 import shutil
-import sys
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -31,9 +28,6 @@ import pyarrow as pa
 import torch
 import typer
 import zarr
-from zarr.codecs import BytesCodec
-from zarr.codecs.bytes import Endian
-from zarr.core.buffer import default_buffer_prototype
 
 from pipeline.atomic import atomic_path
 from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
@@ -44,6 +38,7 @@ from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
 from pipeline.errors import InputError, ParamsError
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.params import param, resolve_path
+from pipeline.zarr_store import raw_chunk_writer
 from pipeline.torch_file import (REASON_LENGTH, REASON_LIMITS, REASON_MALFORMED, REASON_NONFINITE,
                                  REASON_ROTATION, REASON_UNKNOWN, Rows, TorchFile, no_gc,
                                  to_plain, unpack_rows)
@@ -480,7 +475,7 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, store: Path
     keep = np.ones(len(sel), bool)
     ready: list[np.ndarray] = []      # gathered maps not yet written, in order
     n_ready, written = 0, 0
-    raw = _raw_chunk_writer(arr)
+    raw = raw_chunk_writer(arr)
 
     def flush(block: np.ndarray, at: int) -> None:
         if raw is not None and len(block) == CMAP_CHUNK and at % CMAP_CHUNK == 0:
@@ -530,26 +525,6 @@ def _stream_contact_maps(tf: TorchFile, rows: Rows, sel: np.ndarray, store: Path
     g.attrs.update({"schema": CMAP_STORE.kind, "schema_version": CMAP_STORE.version,
                     "grasps": grasps_name, "point_shape": list(shape)})
     return keep
-
-
-def _raw_chunk_writer(arr: zarr.Array) -> Callable[[int, np.ndarray], None] | None:
-    """A writer of whole (CMAP_CHUNK, P) chunks straight to the store, for an array whose codec
-    chain is only little-endian ``bytes`` (a chunk's stored form is then its C-order bytes):
-    3× faster than ``arr[a:b] = block`` for 64 MB chunks (measured 27 vs 93 ms), which copies
-    through the codec pipeline. None when the array is encoded any other way."""
-    codecs = arr.metadata.codecs
-    if (sys.byteorder != "little" or len(codecs) != 1 or not isinstance(codecs[0], BytesCodec)
-            or codecs[0].endian not in (Endian.little, None)):
-        return None
-    store, prefix = arr.store_path.store, arr.store_path.path
-    proto = default_buffer_prototype().buffer
-
-    def write(i: int, block: np.ndarray) -> None:
-        block = np.ascontiguousarray(block, dtype="<f4")
-        key = f"{prefix}/{arr.metadata.encode_chunk_key((i, 0))}"
-        asyncio.run(store.set(key, proto.from_array_like(block.view(np.uint8).reshape(-1))))
-
-    return write
 
 
 def _take(names: list[str] | tuple[str, ...], codes: np.ndarray) -> pa.Array:

@@ -29,6 +29,7 @@ from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.kinematics import HandKinematics
 from pipeline.params import param, resolve_path
 from pipeline.prior import PriorConfig, sample_prior
+from pipeline.zarr_store import raw_chunk_writer
 from schemas.core import validate_group
 from schemas.prior import PRIOR_STORE
 from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty
@@ -84,9 +85,15 @@ def write_prior(hand: StoredHand, path: Path, *, n: int, chunk: int, cfg: PriorC
         bar = tqdm(total=n, desc=f"prior {hand.name}", unit="sample", unit_scale=True,
                    leave=False, disable=not progress)
 
+        raw_p, raw_q = raw_chunk_writer(poses), raw_chunk_writer(qs)
+
         def store(start: int, p: np.ndarray, q: np.ndarray) -> None:
-            poses[start:start + len(p)] = p
-            qs[start:start + len(q)] = q
+            if len(p) == c and raw_p is not None and raw_q is not None:
+                raw_p(start // c, p)   # whole chunk: its bytes go straight to the store
+                raw_q(start // c, q)
+            else:
+                poses[start:start + len(p)] = p
+                qs[start:start + len(q)] = q
 
         # write chunk i in a thread while chunk i+1 is computed (file I/O releases the GIL)
         with ThreadPoolExecutor(max_workers=1) as pool:

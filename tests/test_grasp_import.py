@@ -39,6 +39,7 @@ from pipeline.hands_store import read_hand, write_hands
 from pipeline.kinematics import HandKinematics
 from schemas.grasps import META_KEY, read_grasps, read_rejects
 from stages import grasps as stage
+from pipeline.zarr_store import raw_chunk_writer
 from reference_urdf import original_urdf_fixed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -410,7 +411,7 @@ def test_contact_maps_go_to_the_sidecar_and_come_back(real, tmp_path, monkeypatc
     keep = [c for i, c in enumerate(truth["cmap"]) if i != 3]
     np.testing.assert_array_equal(maps, np.stack([c.numpy()[:, 0] for c in keep]))
     assert g["cmap"].chunks == (4, P)
-    assert stage._raw_chunk_writer(g["cmap"]) is not None   # the direct path was available
+    assert raw_chunk_writer(g["cmap"]) is not None   # the direct path was available
     assert_ok(run("grasps", "validate", out))
     # and back: the exported maps are the source's, bit for bit, shape (P, 1)
     assert_ok(run("export", "--grasps", out, "--out", tmp_path / "back.pt"))
