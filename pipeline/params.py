@@ -65,6 +65,12 @@ def param(params: dict[str, Any], key: str, kind: type, *, root: Path) -> Any:
     return node
 
 
+def option_or_param(value: Any, params: dict[str, Any], key: str, kind: type, *,
+                    root: Path) -> Any:
+    """A CLI option's value, or the params.yaml default at ``key`` when it was not given."""
+    return value if value is not None else param(params, key, kind, root=root)
+
+
 def resolve_path(value: Path | None, params: dict[str, Any], key: str, root: Path) -> Path:
     """A CLI path option (relative to the project root) or the params.yaml default."""
     if value is None:

@@ -72,18 +72,23 @@ def write_store(store: Path, root_spec: GroupSpec, group_spec: GroupSpec, root_k
     return names
 
 
+def open_zarr_group(path: Path, *, what: str, fix: str) -> zarr.Group:
+    """Open the Zarr group at ``path`` read-only, or raise :class:`SchemaError` naming it."""
+    path = Path(path)
+    if not path.exists():
+        raise SchemaError(f"{what} does not exist", path=path, fix=fix)
+    try:
+        return zarr.open_group(str(path), mode="r")
+    except Exception as e:  # zarr raises several types for a non-store
+        raise SchemaError(f"not a Zarr store ({type(e).__name__})", path=path, fix=fix) from None
+
+
 def open_store(store: Path, root_spec: GroupSpec, group_spec: GroupSpec, root_key: str, *,
                check_groups: bool = True) -> list[str]:
     """Validate the root (and every group); return the group names."""
     store = Path(store)
-    if not store.exists():
-        raise SchemaError(f"{root_spec.kind} store does not exist", path=store,
-                          fix="run its stage first (dvc repro)")
-    try:
-        root = zarr.open_group(str(store), mode="r")
-    except Exception as e:  # zarr raises several types for a non-store
-        raise SchemaError(f"not a Zarr store ({type(e).__name__})", path=store,
-                          fix="rebuild it with its stage (dvc repro)") from None
+    root = open_zarr_group(store, what=f"{root_spec.kind} store",
+                           fix="run its stage first (dvc repro)")
     attrs = dict(root.attrs)
     validate_group({}, attrs, root_spec, path=store)
     names = list(attrs[root_key])

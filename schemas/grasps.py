@@ -438,17 +438,11 @@ def validate_grasps(path: Path, store: Path) -> dict[str, Any]:
 
 def open_cmap_store(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(arrays (zarr arrays, not loaded), attrs) of a contact-map sidecar, validated."""
-    import zarr
+    from pipeline.zarr_store import open_zarr_group
 
     path = Path(path)
-    if not path.exists():
-        raise SchemaError("contact-map store does not exist", path=path,
-                          fix="re-import the source with `somo-data import`")
-    try:
-        g = zarr.open_group(str(path), mode="r")
-    except Exception as e:  # zarr raises several types for a non-store
-        raise SchemaError(f"not a Zarr store ({type(e).__name__})", path=path,
-                          fix="re-import the source with `somo-data import`") from None
+    g = open_zarr_group(path, what="contact-map store",
+                        fix="re-import the source with `somo-data import`")
     arrays = {k: g[k] for k in g.array_keys()}
     attrs = dict(g.attrs)
     validate_group(arrays, attrs, CMAP_STORE, path=path)

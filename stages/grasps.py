@@ -37,7 +37,7 @@ from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
                                    split_vectors)
 from pipeline.errors import InputError, ParamsError
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
-from pipeline.params import param, resolve_path
+from pipeline.params import option_or_param, param, resolve_path
 from pipeline.zarr_store import raw_chunk_writer
 from pipeline.torch_file import (REASON_LENGTH, REASON_LIMITS, REASON_MALFORMED, REASON_NONFINITE,
                                  REASON_ROTATION, REASON_UNKNOWN, Rows, TorchFile, no_gc,
@@ -773,11 +773,10 @@ def import_grasps(
     root, params = context()
     src = user_path(source, root)
     store_p = resolve_path(store, params, "hands.store", root)
-    tol = tolerance if tolerance is not None else param(params, "grasps.tolerance", float,
-                                                        root=root)
+    tol = option_or_param(tolerance, params, "grasps.tolerance", float, root=root)
     if not (tol >= 0):
         raise ParamsError(f"tolerance must be >= 0, got {tol}", fix="pass --tolerance 1e-3")
-    fmt = format if format is not None else param(params, "grasps.format", str, root=root)
+    fmt = option_or_param(format, params, "grasps.format", str, root=root)
     if fmt not in ("auto",) + VARIANTS:
         raise ParamsError(f"unknown format {fmt!r}", fix=f"use auto, {FORMAT_HELP}")
     mapping = dict(param(params, "grasps.hand_map", dict, root=root))

@@ -15,7 +15,7 @@ from pipeline.hand_folder import discover
 from pipeline.hand_model import load_hand
 from pipeline.hand_record import HandRecord, compute_hand_record
 from pipeline.hands_store import write_hands
-from pipeline.params import param, resolve_path
+from pipeline.params import option_or_param, resolve_path
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
@@ -87,9 +87,8 @@ def check(path: Annotated[Path, typer.Argument(help="hand folder or .urdf file")
     root, params = context()
     rec = compute_hand_record(
         load_hand(user_path(path, root)),
-        n_points=n_points if n_points is not None else param(params, "hands.n_points", int,
-                                                              root=root),
-        seed=seed if seed is not None else param(params, "seed", int, root=root))
+        n_points=option_or_param(n_points, params, "hands.n_points", int, root=root),
+        seed=option_or_param(seed, params, "seed", int, root=root))
     for line in _report(rec):
         echo(line)
 
@@ -117,8 +116,8 @@ def build(hands_dir: DirOpt = None,
     d = resolve_path(hands_dir, params, "hands.dir", root)
     store = resolve_path(out, params, "hands.store", root)
     man = resolve_path(manifest, params, "hands.manifest", root)
-    k = n_points if n_points is not None else param(params, "hands.n_points", int, root=root)
-    s = seed if seed is not None else param(params, "seed", int, root=root)
+    k = option_or_param(n_points, params, "hands.n_points", int, root=root)
+    s = option_or_param(seed, params, "seed", int, root=root)
     if k < 1:
         raise HandFolderError(f"n_points must be >= 1, got {k}", fix="pass a positive count")
     folders = discover(d)

@@ -15,7 +15,7 @@ from pipeline.object_folder import discover_objects
 from pipeline.object_generator import default_objects, write_object
 from pipeline.object_record import compute_object_record
 from pipeline.objects_store import write_objects
-from pipeline.params import param, resolve_path
+from pipeline.params import option_or_param, param, resolve_path
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Objects: build the objects store, generate the "
@@ -52,10 +52,9 @@ def build(objects_dir: DirOpt = None,
     store = resolve_path(out, params, "objects.store", root)
     man = resolve_path(manifest, params, "objects.manifest", root)
     cache = param(params, "objects.cache", Path, root=root)
-    n = n_points if n_points is not None else param(params, "objects.n_points", int, root=root)
-    dens = density if density is not None else param(params, "objects.density", float,
-                                                     root=root)
-    s = seed if seed is not None else param(params, "seed", int, root=root)
+    n = option_or_param(n_points, params, "objects.n_points", int, root=root)
+    dens = option_or_param(density, params, "objects.density", float, root=root)
+    s = option_or_param(seed, params, "seed", int, root=root)
     method = param(params, "objects.decomposition.method", str, root=root)
     if method not in METHODS:
         raise ParamsError(f"objects.decomposition.method {method!r} unknown",

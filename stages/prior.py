@@ -27,9 +27,9 @@ from pipeline.atomic import atomic_path
 from pipeline.errors import ParamsError, SchemaError
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.kinematics import HandKinematics
-from pipeline.params import param, resolve_path
+from pipeline.params import option_or_param, param, resolve_path
 from pipeline.prior import PriorConfig, sample_prior
-from pipeline.zarr_store import raw_chunk_writer
+from pipeline.zarr_store import open_zarr_group, raw_chunk_writer
 from schemas.core import validate_group
 from schemas.prior import PRIOR_STORE
 from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty
@@ -42,6 +42,12 @@ def _code_hash() -> str:
     for mod in (kinematics, prior_lib, rotations, sys.modules[__name__]):
         h.update(Path(mod.__file__).read_bytes())
     return h.hexdigest()
+
+
+def config_dict(cfg: PriorConfig, n: int, seed: int) -> dict:
+    """What a prior store was made with (stored, and hashed into its key)."""
+    return {"alpha_low": cfg.alpha_low, "alpha_high": cfg.alpha_high, "sigma": cfg.sigma,
+            "root_rotation": cfg.root_rotation, "n": n, "seed": seed}
 
 
 def config_hash(hand: StoredHand, cfg: dict) -> str:
@@ -68,8 +74,7 @@ def write_prior(hand: StoredHand, path: Path, *, n: int, chunk: int, cfg: PriorC
     """Sample ``n`` prior configurations of ``hand`` into ``path``; returns seconds spent."""
     kin = HandKinematics(hand.kinematic_spec(), device=device)
     L, J = len(kin.spec.token_links), kin.spec.n_joints
-    conf = {"alpha_low": cfg.alpha_low, "alpha_high": cfg.alpha_high, "sigma": cfg.sigma,
-            "root_rotation": cfg.root_rotation, "n": n, "seed": seed}
+    conf = config_dict(cfg, n, seed)
     # one generator per hand, seeded from (seed, hand name): hands are independent of each other
     gen = torch.Generator().manual_seed((seed * 1_000_003 + zlib.crc32(hand.name.encode()))
                                         % 2**63)
@@ -122,10 +127,7 @@ def write_prior(hand: StoredHand, path: Path, *, n: int, chunk: int, cfg: PriorC
 
 def read_prior(path: Path) -> tuple[np.ndarray, np.ndarray, dict]:
     """(poses (N, L, 6), q (N, J), attrs) of one prior store, validated."""
-    try:
-        g = zarr.open_group(str(path), mode="r")
-    except Exception:
-        raise SchemaError("not a prior store", path=path, fix="run `somo-data prior`") from None
+    g = open_zarr_group(path, what="prior store", fix="run `somo-data prior`")
     arrays = {k: g[k] for k in g.array_keys()}
     attrs = dict(g.attrs)
     validate_group(arrays, attrs, PRIOR_STORE, path=path)
@@ -150,8 +152,8 @@ def prior(hand: Annotated[Optional[list[str]], typer.Option(
     root, params = context()
     store_p = resolve_path(store, params, "hands.store", root)
     out_d = resolve_path(out, params, "prior.dir", root)
-    n_ = n if n is not None else param(params, "prior.n", int, root=root)
-    seed_ = seed if seed is not None else param(params, "seed", int, root=root)
+    n_ = option_or_param(n, params, "prior.n", int, root=root)
+    seed_ = option_or_param(seed, params, "seed", int, root=root)
     if n_ < 1:
         raise ParamsError(f"n must be >= 1, got {n_}", fix="pass a positive --n")
     try:
@@ -178,8 +180,7 @@ def prior(hand: Annotated[Optional[list[str]], typer.Option(
                 shutil.rmtree(p)
     for h in chosen:
         sh = read_hand(store_p, h)
-        conf = {"alpha_low": cfg.alpha_low, "alpha_high": cfg.alpha_high, "sigma": cfg.sigma,
-                "root_rotation": cfg.root_rotation, "n": n_, "seed": seed_}
+        conf = config_dict(cfg, n_, seed_)
         path = out_d / f"{h}.zarr"
         if not force and existing_hash(path) == config_hash(sh, conf):
             echo(f"prior {h}: up to date")

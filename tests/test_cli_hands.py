@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from pipeline.hands_store import open_hands_store
 from stages.cli import app
+from cli_assertions import assert_one_error
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -47,19 +48,6 @@ def run(*args: str):
 
 def assert_ok(result) -> None:
     assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
-
-
-def assert_one_error(result, names: Path | str) -> str:
-    """Exit 2, no traceback, stderr is exactly one line ``error: …`` that names ``names``."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    assert result.exception is None or isinstance(result.exception, SystemExit), \
-        repr(result.exception)
-    assert "Traceback" not in result.output
-    lines = result.stderr.splitlines()
-    assert len(lines) == 1, repr(result.stderr)
-    assert lines[0].startswith("error: "), repr(result.stderr)
-    assert str(names) in lines[0], (str(names), lines[0])
-    return lines[0]
 
 
 def write_urdf(folder: Path, body: str, name: str = "hand.urdf",

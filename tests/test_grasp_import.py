@@ -40,6 +40,7 @@ from pipeline.kinematics import HandKinematics
 from schemas.grasps import META_KEY, read_grasps, read_rejects
 from stages import grasps as stage
 from pipeline.zarr_store import raw_chunk_writer
+from cli_assertions import assert_one_error as _assert_one_error
 from reference_urdf import original_urdf_fixed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,14 +84,7 @@ def assert_ok(result) -> str:
 
 def assert_one_error(result, name: str) -> str:
     """Exit 2, no traceback, stderr is one line ``error: …`` naming ``name`` with a fix."""
-    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
-    assert result.exception is None or isinstance(result.exception, SystemExit), \
-        repr(result.exception)
-    assert "Traceback" not in result.output
-    lines = result.stderr.splitlines()
-    assert len(lines) == 1, repr(result.stderr)
-    assert lines[0].startswith("error: ") and name in lines[0] and " — " in lines[0], lines[0]
-    return lines[0]
+    return _assert_one_error(result, name, require_fix=True)
 
 
 def rot6d_decode(d6: np.ndarray) -> np.ndarray:

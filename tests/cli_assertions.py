@@ -1,0 +1,21 @@
+"""Test helper: what a bad-input CLI run must look like."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def assert_one_error(result, names: Path | str, *, require_fix: bool = False) -> str:
+    """Exit 2, no traceback, stderr is exactly one line ``error: …`` that names ``names``
+    (and, with ``require_fix``, carries a ``— fix`` part). Returns that line."""
+    assert result.exit_code == 2, (result.exit_code, result.output, result.exception)
+    assert result.exception is None or isinstance(result.exception, SystemExit), \
+        repr(result.exception)
+    assert "Traceback" not in result.output
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1, repr(result.stderr)
+    assert lines[0].startswith("error: "), repr(result.stderr)
+    assert str(names) in lines[0], (str(names), lines[0])
+    if require_fix:
+        assert " — " in lines[0], lines[0]
+    return lines[0]
