@@ -42,3 +42,32 @@ prior:
   root_rotation: uniform       # uniform (Haar on SO(3)) | euler (XYZ angles ~ U[-π, π]³, the paper)
   chunk: 8192                  # samples per Zarr chunk and per FK batch
   device: auto                 # auto (CUDA when present) | cpu | cuda
+
+filter:
+  input: artifacts/augment/grasps.parquet   # grasps to test (the augment stage's output)
+  out: artifacts/filter/grasps.parquet      # every input row + the filter columns (`stable`)
+  cache: .cache/physics        # simulator URDFs / convex-hull OBJ files by content (survives reruns)
+  workers: 0                   # worker processes, one pybullet world each; 0 = every core
+  chunk: 32                    # grasps per work unit (one (hand, object) pair; unit of resume)
+  dataset_mode: true           # also require drift <= max_drift (D(R,O)'s CMapDataset_filtered rule)
+  hull_vertices: 64            # cap on the vertices of each convex collision piece (speed)
+  protocol:                    # pipeline/stability.py Protocol; D(R,O) values where physical
+    dt: 0.01                   # s per control step (D(R,O): 1/100 s)
+    substeps: 2                # physics substeps per step (D(R,O): 2)
+    solver_iterations: 10      # constraint-solver iterations per substep
+    friction: 3.0              # lateral friction, hand links and object (D(R,O): 3.0)
+    grasp_time: 1.0            # s, closing phase (D(R,O): 100 steps)
+    push_time: 1.0             # s per push, 6 pushes +x +y +z -x -y -z (D(R,O): 100 steps each)
+    push_scale: 0.5            # push force = push_scale x object mass, N (D(R,O): 0.5)
+    open_fraction: 0.25        # start opened 25 % of the way to the opening limit (D(R,O))
+    squeeze_fraction: 0.15     # target 15 % of the way to the closing limit (D(R,O))
+    ramp: 0.5                  # s over which the joint targets move from start to target
+    closing_min_cos: 0.2       # joints whose motion is this tangential to the object are held
+    max_torque: 1.0            # N m, revolute motor limit
+    max_force: 20.0            # N, prismatic motor limit
+    position_gain: 0.1         # pybullet POSITION_CONTROL gains (0.3 lets a 20 N jaw push through a box)
+    velocity_gain: 1.0
+    joint_damping: 0.05        # required: without it light finger links push through contacts
+    object_damping: 0.0        # object linear/angular damping (free body, gravity off)
+    max_displacement: 0.02     # m, stable if |end - start| <= this (D(R,O): 2 cm)
+    max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)

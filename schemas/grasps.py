@@ -46,12 +46,14 @@ from schemas.core import ArraySpec, AttrSpec, GroupSpec, validate_group, validat
 
 META_KEY = b"somo"
 SPLITS = ("train", "validate", "unassigned")
-SOURCE_FORMATS = ("cmap", "cmap-filtered", "multidex")
+SOURCE_FORMATS = ("cmap", "cmap-filtered", "multidex", "synth", "augment")
 REJECT_REASONS = ("unknown_robot", "wrong_length", "non_finite", "out_of_limits", "bad_rotation",
                   "malformed_row")
 # values of the stored root rotation per source format (Euler XYZ or rot6d)
-SOURCE_ROOT_LEN = {"cmap": 6, "cmap-filtered": 3, "multidex": 6}
-POST_SIM = {"cmap": False, "cmap-filtered": True, "multidex": False}
+# (synth / augment: the optimiser's root rotation as a wxyz quaternion, = root_quat)
+SOURCE_ROOT_LEN = {"cmap": 6, "cmap-filtered": 3, "multidex": 6, "synth": 4, "augment": 4}
+POST_SIM = {"cmap": False, "cmap-filtered": True, "multidex": False, "synth": False,
+            "augment": False}
 QUAT_TOL = 1e-5
 
 FRAMES = ("object frame = the object mesh file's coordinates, identity pose, unscaled; "
@@ -78,6 +80,77 @@ GRASPS_SCHEMA = pa.schema([
     pa.field("importer_version", pa.string(), nullable=False),
 ])
 
+# Optional column groups: a grasps file may carry any of these after the required columns
+# (declared here once; readers check their types, writers keep this order).
+# The stability filter (`somo-data filter`, pipeline/stability.py) adds FILTER_COLUMNS; grasp
+# synthesis (`somo-data augment`) adds ENERGY_COLUMNS.
+N_PUSHES = 6
+FILTER_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
+    (pa.field("stable", pa.bool_(), nullable=False),
+     "displacement <= filter max_displacement (and, in dataset mode, drift <= max_drift); "
+     "False for rows whose simulation failed"),
+    (pa.field("stable_per_direction", pa.bool_(), nullable=False),
+     "every push_displacement <= max_displacement (GenDexGrasp-style, stricter)"),
+    (pa.field("displacement", pa.float32(), nullable=False),
+     "m, object centre of mass: |end - start|, start = after the grasp phase (D(R,O) rule)"),
+    (pa.field("push_displacement", pa.list_(pa.float32(), N_PUSHES), nullable=False),
+     "(6,) m, displacement during each push, order +x +y +z -x -y -z (object frame)"),
+    (pa.field("max_displacement", pa.float32(), nullable=False),
+     "m, largest |p(t) - start| during the push phase"),
+    (pa.field("drift", pa.float32(), nullable=False),
+     "m, |end - initial|: distance from where the object was placed (dataset-mode rule)"),
+    (pa.field("penetration", pa.float32(), nullable=False),
+     "m, deepest hand surface sample inside the object at the input grasp (object SDF)"),
+    (pa.field("closing_sign", pa.list_(pa.int8()), nullable=False),
+     "(J,) per joint: +1/-1 the direction that closes on the object, 0 = held (geometry)"),
+    (pa.field("q_settled", pa.list_(pa.float32()), nullable=False),
+     "(J,) joint values after the test, canonical order"),
+    (pa.field("root_t_settled", pa.list_(pa.float32(), 3), nullable=False),
+     "(3,) m, root frame in the object frame after the test (inv(T_object) T_root)"),
+    (pa.field("root_quat_settled", pa.list_(pa.float32(), 4), nullable=False),
+     "(4,) wxyz, w >= 0, root rotation in the object frame after the test"),
+    (pa.field("contacts_settled", pa.int32(), nullable=False),
+     "hand links touching the object at the end"),
+    (pa.field("sim_status", pa.string(), nullable=False),
+     "ok | error (an exception in the simulation) | crashed (the worker process died)"),
+    (pa.field("sim_message", pa.string(), nullable=False), "what failed, '' when ok"),
+    (pa.field("simulator", pa.string(), nullable=False), "engine and version, e.g. pybullet 3.2.7"),
+    (pa.field("protocol_hash", pa.string(), nullable=False),
+     "sha256[:16] of the protocol parameters, protocol version and simulator (metadata "
+     "'filter' holds the parameters)"),
+)
+SIM_STATUS = ("ok", "error", "crashed")
+ENERGY_COLUMNS: tuple[tuple[pa.Field, str], ...] = tuple(
+    (pa.field(f"energy_{k}", pa.float32(), nullable=False), doc) for k, doc in (
+        ("total", "weighted sum of the terms below (synthesis params)"),
+        ("fc", "force-closure residual |G n|^2 over the contacts"),
+        ("dis", "m, sum of |sdf| at the contact points"),
+        ("pen", "m, hand-into-object penetration (sum of relu(-sdf))"),
+        ("spen", "m, self-penetration between non-adjacent links"),
+        ("joints", "rad | m, joint-limit excess"),
+    ))
+OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS
+_OPTIONAL = {f.name: f for f, _ in OPTIONAL_COLUMNS}
+FILTER_COLUMN_NAMES = tuple(f.name for f, _ in FILTER_COLUMNS)
+ENERGY_COLUMN_NAMES = tuple(f.name for f, _ in ENERGY_COLUMNS)
+
+
+def file_schema(names: list[str] | tuple[str, ...]) -> pa.Schema:
+    """The required columns + the optional ones among ``names``, in registry order."""
+    extra = [f for f, _ in OPTIONAL_COLUMNS if f.name in set(names)]
+    return pa.schema(list(GRASPS_SCHEMA) + extra)
+
+
+def validate_columns(table: pa.Table | pa.Schema, *, path: Path | None = None) -> None:
+    """Required columns exactly typed; any other column must be a known optional one."""
+    got = table.schema if isinstance(table, pa.Table) else table
+    unknown = [n for n in got.names if n not in GRASPS_SCHEMA.names and n not in _OPTIONAL]
+    if unknown:
+        raise SchemaError(f"unexpected column(s) {unknown}", path=path,
+                          fix="rebuild the file with this version of somo-data")
+    validate_table(got, file_schema(got.names), path=path)
+
+
 GRASPS_META: dict[str, Any] = {
     "schema": "somo.grasps",
     "schema_version": 1,
@@ -98,6 +171,7 @@ GRASPS_META: dict[str, Any] = {
         "source_root": "(3,) Euler XYZ rad or (6,) rot6d, the root rotation exactly as stored",
         "is_post_sim": "True for cmap-filtered (D(R,O) stores post-simulation poses)",
         "importer_version": "somo-data version and importer revision that wrote the row",
+        **{f.name: doc for f, doc in OPTIONAL_COLUMNS},
     },
 }
 
@@ -263,8 +337,8 @@ def check_rows(table: pa.Table, meta: dict[str, Any], *, path: Path | None = Non
     """Every per-row invariant: q length = the hand's joint count, unit quaternions with
     w >= 0 (1e-5), finite numbers, allowed split / format values, source_root length and
     is_post_sim consistent with source_format, and (``recompute_ids``) grasp_id = content hash."""
-    validate_table(table, GRASPS_SCHEMA, path=path)
-    nulls = [f.name for f in GRASPS_SCHEMA if table.column(f.name).null_count]
+    validate_columns(table, path=path)
+    nulls = [n for n in table.column_names if table.column(n).null_count]
     if nulls:
         raise SchemaError(f"null values in column(s) {nulls}", path=path,
                           fix="re-import the source with `somo-data import`")
@@ -334,16 +408,18 @@ def write_grasps(table: pa.Table, path: Path, hands_meta: dict[str, dict], *,
     meta.update({"hands": hands_meta, "contact_maps": None, "sources": []})
     meta.update(extra or {})
     check_rows(table, meta, path=path, recompute_ids=False)
-    table = table.cast(GRASPS_SCHEMA).replace_schema_metadata(
+    schema = file_schema(table.column_names)
+    table = table.select(schema.names).cast(schema).replace_schema_metadata(
         {META_KEY: json.dumps(meta, sort_keys=True).encode()})
     with atomic_path(path) as tmp:
         # dictionary pages only for the repetitive string columns (measured: 40 % faster to
         # write than dictionary-encoding floats and ids too, and smaller)
-        pq.write_table(table, tmp, compression="zstd", use_dictionary=_DICT_COLUMNS)
+        pq.write_table(table, tmp, compression="zstd",
+                       use_dictionary=[c for c in _DICT_COLUMNS if c in schema.names])
 
 
 _DICT_COLUMNS = ["hand", "object", "split", "source", "source_format", "source_robot",
-                 "importer_version"]
+                 "importer_version", "sim_status", "simulator", "protocol_hash"]
 
 
 def read_grasps(path: Path, hands_store: Path | None = None) -> tuple[pa.Table, dict[str, Any]]:
@@ -364,7 +440,7 @@ def read_grasps(path: Path, hands_store: Path | None = None) -> tuple[pa.Table, 
                           fix="point the command at a file written by `somo-data import`") \
             from None
     meta = file_meta(table.schema, path)
-    validate_table(table, GRASPS_SCHEMA, path=path)
+    validate_columns(table, path=path)
     if hands_store is not None:
         check_hands_match(meta, hands_store, path)
     return table, meta

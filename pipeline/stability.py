@@ -1,0 +1,263 @@
+"""The grasp stability test (D(R,O)-Grasp's protocol) in pybullet, for any hand.
+
+Protocol (``../shared/reference/stability_protocol.md``; every number is a field of
+:class:`Protocol`, the defaults in ``params.yaml`` are D(R,O)'s where they are physical):
+
+1. **World.** Gravity off. The hand's root frame is the simulator's fixed base at the world
+   origin (the six virtual root joints are removed: exact, where Isaac holds them with PD); the
+   object — the objects stage's convex decomposition, mass and inertia from its density — is
+   placed at ``inv(T_root)``, i.e. the grasp's relative pose. Friction ``friction`` on every hand
+   link and on the object, no restitution, no rolling/spinning friction.
+2. **Closing.** For each joint, the sign of its motion that moves its links' surface points
+   into the object (:func:`pipeline.grasp_closing.closing_signs`, geometry only, no per-hand table);
+   joints whose motion is mostly tangential (mean cosine below ``closing_min_cos``) have no closing
+   direction and are held at the grasp value. The hand starts at ``outer_q = q + open·(opening
+   limit − q)`` and is driven (position control, force limit, gains, joint damping) towards
+   ``inner_q = q + squeeze·(closing limit − q)``; the target ramps from ``outer_q`` to ``inner_q``
+   over ``ramp`` seconds and then stays fixed. Mimic joints are driven as independent joints,
+   each to its own target (as D(R,O) and Isaac do).
+3. **Grasp phase** ``grasp_time`` s, then ``start`` = object centre of mass.
+4. **Pushes**: six blocks of ``push_time`` s in the order +x, +y, +z, −x, −y, −z of the object's
+   initial frame (= D(R,O)'s env frame), force ``push_scale × mass`` N re-applied at the centre of
+   mass every step, no reset in between.
+5. **Result**: displacement ``‖end − start‖`` (stable if ≤ ``max_displacement``), the
+   displacement during each push, the largest distance from ``start`` during the push phase, the
+   distance from the object's initial position (dataset mode also requires ≤ ``max_drift``), the
+   settled joint vector and the root pose re-expressed in the final object frame (what
+   CMapDataset_filtered stores).
+
+Displacements are of the object's centre of mass (frame independent), in metres.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.physics_assets import ObjectBody, PhysicsHand
+
+PUSH_ORDER = ("+x", "+y", "+z", "-x", "-y", "-z")
+_PUSH_DIRS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
+                      dtype=np.float64)
+PROTOCOL_VERSION = 1     # bump when the simulation code changes what a test computes
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Stability-test parameters (``filter.protocol`` in ``params.yaml``). SI units."""
+
+    dt: float = 0.01                  # s per step (D(R,O): 1/100)
+    substeps: int = 2                 # physics substeps per step (D(R,O): 2)
+    solver_iterations: int = 10       # constraint-solver iterations per substep
+    friction: float = 3.0             # lateral friction, hand and object
+    grasp_time: float = 1.0           # s, closing phase
+    push_time: float = 1.0            # s per push direction
+    push_scale: float = 0.5           # push force = push_scale × object mass (N)
+    open_fraction: float = 0.25       # outer_q = q + open_fraction · (opening limit − q)
+    squeeze_fraction: float = 0.15    # inner_q = q + squeeze_fraction · (closing limit − q)
+    ramp: float = 0.5                 # s over which the target moves outer_q → inner_q
+    closing_min_cos: float = 0.2      # |mean cos| below this: the joint has no closing direction
+    max_torque: float = 1.0           # N·m, motor limit of revolute joints
+    max_force: float = 20.0           # N, motor limit of prismatic joints
+    position_gain: float = 0.1        # pybullet POSITION_CONTROL positionGain
+    velocity_gain: float = 1.0        # pybullet POSITION_CONTROL velocityGain
+    joint_damping: float = 0.05       # pybullet jointDamping on every hand joint
+    object_damping: float = 0.0       # linear and angular damping of the object
+    max_displacement: float = 0.02    # m, stable if end − start ≤ this
+    max_drift: float = 0.05           # m, dataset mode: end − initial ≤ this as well
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Protocol:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise KeyError(unknown)
+        return cls(**{k: type(getattr(cls(), k))(v) for k, v in d.items()})
+
+    def digest(self) -> str:
+        """sha256 (16 hex) of every parameter + :data:`PROTOCOL_VERSION` + the simulator version."""
+        blob = json.dumps({"protocol": asdict(self), "version": PROTOCOL_VERSION,
+                           "simulator": simulator_name()}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def simulator_name() -> str:
+    """``pybullet <version>`` of the installed wheel."""
+    from importlib import metadata
+    return f"pybullet {metadata.version('pybullet')}"
+
+
+# --------------------------------------------------------------------------- simulation
+
+
+@contextlib.contextmanager
+def stdout_to_stderr() -> Iterator[None]:
+    """pybullet prints C-level warnings to stdout (file descriptor 1); send them to stderr so
+    that the CLI's stdout stays parseable."""
+    import sys
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+@dataclass(frozen=True)
+class TestResult:
+    """One simulated grasp. Metres; ``root_settled`` (4, 4) root frame in the final object frame;
+    ``q_settled`` (J,) the joint values at the end, canonical order."""
+
+    push_displacement: np.ndarray      # (6,) COM displacement during each push, PUSH_ORDER
+    displacement: float                # ‖end − start‖
+    max_displacement: float            # max over the push phase of ‖p(t) − start‖
+    drift: float                       # ‖end − initial‖
+    q_settled: np.ndarray
+    root_settled: np.ndarray
+    contacts: int                      # hand links touching the object at the end
+
+
+def _quat_xyzw(R: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_matrix(R).as_quat().tolist()
+
+
+def _matrix(quat_xyzw) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_quat(quat_xyzw).as_matrix()
+
+
+class StabilityWorld:
+    """One pybullet world (``p.DIRECT``) holding one hand and one object; reused for every grasp
+    of that pair (reset by ``restoreState``, never reloaded)."""
+
+    def __init__(self, protocol: Protocol, hand: PhysicsHand, obj: ObjectBody,
+                 object_file: Path) -> None:
+        import pybullet as p
+        import pybullet_utils.bullet_client as bc
+
+        self.p = p
+        self.protocol = protocol
+        with stdout_to_stderr():
+            self.client = bc.BulletClient(connection_mode=p.DIRECT)
+            c = self.client
+            c.setGravity(0, 0, 0)
+            c.setPhysicsEngineParameter(fixedTimeStep=protocol.dt / protocol.substeps,
+                                        numSubSteps=0,
+                                        numSolverIterations=protocol.solver_iterations,
+                                        deterministicOverlappingPairs=1)
+            self.hand = c.loadURDF(str(hand.urdf), useFixedBase=True,
+                                   flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_MERGE_FIXED_LINKS
+                                   | p.URDF_IGNORE_VISUAL_SHAPES)
+        index = {}
+        for i in range(c.getNumJoints(self.hand)):
+            info = c.getJointInfo(self.hand, i)
+            index[info[1].decode()] = (i, info[2])
+        missing = [n for n in hand.joint_names if n not in index]
+        if missing:
+            raise RuntimeError(f"pybullet did not load joints {missing} of {hand.urdf}")
+        self.joints = [index[n][0] for n in hand.joint_names]
+        prismatic = np.array([index[n][1] == p.JOINT_PRISMATIC for n in hand.joint_names])
+        self.forces = np.where(prismatic, protocol.max_force, protocol.max_torque).tolist()
+        for li in range(-1, c.getNumJoints(self.hand)):
+            c.changeDynamics(self.hand, li, lateralFriction=protocol.friction,
+                             spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
+        for j in self.joints:
+            c.changeDynamics(self.hand, j, jointDamping=protocol.joint_damping)
+        # the object: one rigid body from the convex parts, base frame = object frame
+        with stdout_to_stderr():
+            shapes = c.createCollisionShape(p.GEOM_MESH, fileName=str(object_file))
+        self.inertial = np.eye(4)
+        self.inertial[:3, :3] = obj.inertia_rotation
+        self.inertial[:3, 3] = obj.com
+        self.object = c.createMultiBody(baseMass=obj.mass, baseCollisionShapeIndex=shapes,
+                                        baseInertialFramePosition=obj.com.tolist(),
+                                        baseInertialFrameOrientation=_quat_xyzw(
+                                            obj.inertia_rotation))
+        c.changeDynamics(self.object, -1, lateralFriction=protocol.friction,
+                         spinningFriction=0.0, rollingFriction=0.0, restitution=0.0,
+                         linearDamping=protocol.object_damping,
+                         angularDamping=protocol.object_damping,
+                         localInertiaDiagonal=obj.inertia_diagonal.tolist())
+        self.mass = obj.mass
+        self.state = c.saveState()
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.client.disconnect()
+
+    def _object_pose(self) -> np.ndarray:
+        """(4, 4) object-frame pose in the world (= the hand's root frame)."""
+        pos, orn = self.client.getBasePositionAndOrientation(self.object)
+        T = np.eye(4)
+        T[:3, :3] = _matrix(orn)
+        T[:3, 3] = pos
+        return T @ np.linalg.inv(self.inertial)
+
+    def test(self, q_start: np.ndarray, q_target: np.ndarray, object_pose: np.ndarray
+             ) -> TestResult:
+        """Simulate one grasp.
+
+        Args:
+            q_start, q_target: (J,) outer_q / inner_q, canonical joint order.
+            object_pose: (4, 4) the object frame in the hand's root frame (= inv(T_root)).
+        """
+        c, p, pr = self.client, self.p, self.protocol
+        c.restoreState(self.state)
+        for j, v in zip(self.joints, q_start):
+            c.resetJointState(self.hand, j, float(v), 0.0)
+        W = object_pose @ self.inertial                       # COM frame in the world
+        c.resetBasePositionAndOrientation(self.object, W[:3, 3].tolist(), _quat_xyzw(W[:3, :3]))
+        c.resetBaseVelocity(self.object, [0, 0, 0], [0, 0, 0])
+        n_grasp = round(pr.grasp_time / pr.dt)
+        n_ramp = max(1, round(pr.ramp / pr.dt))
+        n_push = round(pr.push_time / pr.dt)
+        kp = [pr.position_gain] * len(self.joints)
+        kd = [pr.velocity_gain] * len(self.joints)
+        q_start = np.asarray(q_start, dtype=np.float64)
+        q_target = np.asarray(q_target, dtype=np.float64)
+        initial = np.array(c.getBasePositionAndOrientation(self.object)[0])
+        substeps = range(pr.substeps)
+        for step in range(n_grasp):
+            if step < n_ramp:
+                a = (step + 1) / n_ramp
+                c.setJointMotorControlArray(self.hand, self.joints, p.POSITION_CONTROL,
+                                            targetPositions=(q_start + a * (q_target - q_start)
+                                                             ).tolist(),
+                                            forces=self.forces, positionGains=kp,
+                                            velocityGains=kd)
+            for _ in substeps:
+                c.stepSimulation()
+        start = np.array(c.getBasePositionAndOrientation(self.object)[0])
+        push_world = object_pose[:3, :3] @ _PUSH_DIRS.T * (pr.push_scale * self.mass)  # (3, 6)
+        disp = np.zeros(6)
+        max_d = 0.0
+        before = start
+        for k in range(6):
+            f = push_world[:, k].tolist()
+            for _ in range(n_push):
+                for _ in substeps:
+                    pos = c.getBasePositionAndOrientation(self.object)[0]
+                    c.applyExternalForce(self.object, -1, f, pos, p.WORLD_FRAME)
+                    c.stepSimulation()
+                now = np.array(c.getBasePositionAndOrientation(self.object)[0])
+                max_d = max(max_d, float(np.linalg.norm(now - start)))
+            disp[k] = float(np.linalg.norm(now - before))
+            before = now
+        end = before
+        q_end = np.array([s[0] for s in c.getJointStates(self.hand, self.joints)])
+        T_obj = self._object_pose()
+        contacts = {pt[3] for pt in c.getContactPoints(self.hand, self.object)}
+        return TestResult(disp, float(np.linalg.norm(end - start)), max_d,
+                          float(np.linalg.norm(end - initial)), q_end, np.linalg.inv(T_obj),
+                          len(contacts))

@@ -1,0 +1,376 @@
+"""The stability filter (``somo-data filter``, pipeline/stability.py) on real inputs: the
+generated parallel-jaw gripper and a 4 cm box made by the objects stage, real pybullet.
+
+Physics sanity (the issue's acceptance): closed on the box between its pads → stable; the same
+grasp with the jaws 2 cm away → not; the hand 10 cm away → not; a grasp deep inside the box →
+flagged by the penetration column; the same input twice → the same result. Also: a test's
+result does not depend on the grasps simulated before it in the same world (what makes a
+resumed run equal an uninterrupted one), SIGKILL + rerun equals an uninterrupted run, a worker
+killed mid-run is reported on its grasp and the run goes on, bad inputs exit 2 with one line,
+and every hand of ../shared plus a hand the code has never seen runs through.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli_assertions import assert_one_error
+from pipeline.grasp_closing import closing_signs, closing_targets
+from pipeline.grasp_table import grasp_table, hand_meta
+from pipeline.hand_generator import preset, remove_finger, write_hand, change_phalanges
+from pipeline.hand_model import load_hand
+from pipeline.hands_store import read_hand
+from pipeline.kinematics import HandKinematics
+from pipeline.objects_store import read_object
+from pipeline.physics_assets import object_body_parts, physics_hand_urdf, write_parts_obj
+from pipeline.stability import Protocol, StabilityWorld
+from schemas.grasps import FILTER_COLUMN_NAMES, write_grasps
+from stages.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
+JAW = "gen_parallel_jaw"
+BOX = "somo+box_4cm"
+# jaw geometry (pipeline/hand_generator.py parallel_jaw preset): the pads' inner faces are at
+# x = ±(0.04 − q) in the palm frame, centred at z = 0.095; the 4 cm box is centred at
+# (0, 0, 0.02) in its own frame, so root_t = (0, 0, −0.075) puts it between the pads and
+# q = 0.02 makes them touch its faces.
+ROOT_T = np.array([0.0, 0.0, -0.075])
+Q_TOUCH = 0.02
+
+
+def run(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def _ok(result) -> None:
+    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory) -> Path:
+    """A project with the jaw gripper and the 4 cm box built into its stores."""
+    root = tmp_path_factory.mktemp("filter") / "proj"
+    (root / "data" / "hands").mkdir(parents=True)
+    (root / "data" / "objects" / "somo").mkdir(parents=True)
+    shutil.copy(REPO / "params.yaml", root / "params.yaml")
+    shutil.copytree(REPO / "data" / "hands" / JAW, root / "data" / "hands" / JAW)
+    shutil.copytree(REPO / "data" / "objects" / "somo" / "box_4cm",
+                    root / "data" / "objects" / "somo" / "box_4cm")
+    old = Path.cwd()
+    os.chdir(root)
+    try:
+        _ok(run("hands", "build", "--n-points", "128"))
+        _ok(run("objects", "build", "--n-points", "8192"))
+    finally:
+        os.chdir(old)
+    return root
+
+
+@pytest.fixture
+def in_project(project, monkeypatch) -> Path:
+    monkeypatch.delenv("SOMO_ROOT", raising=False)
+    monkeypatch.chdir(project)
+    return project
+
+
+def jaw_poses(cases: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """[(q, dx)] → root poses (N, 4, 4) shifted by dx along x, q (N, 2)."""
+    T = np.tile(np.eye(4), (len(cases), 1, 1))
+    T[:, :3, 3] = ROOT_T
+    T[:, 0, 3] += [dx for _, dx in cases]
+    return T, np.array([[q, q] for q, _ in cases])
+
+
+def write_jaw_grasps(project: Path, path: Path, cases: list[tuple[float, float]],
+                     object_id: str = BOX) -> Path:
+    sh = read_hand(project / "artifacts" / "hands.zarr", JAW)
+    T, q = jaw_poses(cases)
+    write_grasps(grasp_table(JAW, object_id, T, q, source="test", source_format="synth",
+                             version="test"), path, {JAW: hand_meta(sh)})
+    return path
+
+
+# --------------------------------------------------------------------------- physics sanity
+
+
+def test_physics_sanity(in_project):
+    cases = [(Q_TOUCH, 0.0),        # pads on the box faces
+             (0.0, 0.0),            # jaws 2 cm from the faces
+             (Q_TOUCH, 0.10),       # the hand 10 cm beside the box
+             (0.035, 0.0)]          # pads 1.5 cm inside the box
+    src = write_jaw_grasps(in_project, in_project / "cases.parquet", cases)
+    _ok(run("filter", "--grasps", str(src), "--out", "a.parquet", "--workers", "2"))
+    _ok(run("filter", "--grasps", str(src), "--out", "b.parquet", "--workers", "1"))
+    a, b = pq.read_table(in_project / "a.parquet"), pq.read_table(in_project / "b.parquet")
+    assert a.num_rows == 4
+    stable = a.column("stable").to_pylist()
+    assert stable == [True, False, False, False]
+    assert a.column("sim_status").to_pylist() == ["ok"] * 4
+    disp = np.array(a.column("displacement").to_pylist())
+    assert disp[0] < 0.002 and disp[1] > 0.1 and disp[2] > 0.1
+    pen = np.array(a.column("penetration").to_pylist())
+    assert pen[0] < 1e-3 and pen[1] == 0 and pen[2] == 0
+    assert 0.013 < pen[3] < 0.017                       # 1.5 cm: the pads' depth in the box
+    # both jaws close by +q (the generator's ground truth), from geometry alone
+    assert a.column("closing_sign").to_pylist()[0] == [1, 1]
+    # held: the jaws stop on the box faces, the object stays between them
+    q_set = np.array(a.column("q_settled").to_pylist()[0])
+    assert np.all(np.abs(q_set - Q_TOUCH) < 0.003)
+    assert a.column("contacts_settled").to_pylist()[0] >= 2
+    # the same input twice (and with another worker count) → the same result, bit for bit
+    for c in FILTER_COLUMN_NAMES:
+        assert a.column(c).to_pylist() == b.column(c).to_pylist(), c
+    # input rows kept unchanged
+    src_t = pq.read_table(src)
+    for c in src_t.column_names:
+        assert a.column(c).to_pylist() == src_t.column(c).to_pylist(), c
+
+
+def test_result_does_not_depend_on_history(in_project):
+    """A world reused across grasps gives each grasp the result of a fresh world."""
+    store = in_project / "artifacts"
+    sh = read_hand(store / "hands.zarr", JAW)
+    so = read_object(store / "objects.zarr", BOX)
+    kin = HandKinematics(sh.kinematic_spec())
+    cache = in_project / ".cache" / "physics"
+    ph = physics_hand_urdf(load_hand(in_project / "data" / "hands" / JAW), cache)
+    body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
+                             so.arrays["hull_offsets"][...], so.attrs["density"])
+    proto = Protocol(push_time=0.3, grasp_time=0.6)
+    T, q = jaw_poses([(0.035, 0.0), (Q_TOUCH, 0.0), (0.0, 0.0)])
+    sign = closing_signs(kin, sh.arrays["link_points"][..., :3], q, T, so.sdf(), 0.2)
+    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
+                                   0.25, 0.15)
+    w = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
+    seq = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(3)]
+    w.close()
+    fresh = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
+    alone = fresh.test(outer[1], inner[1], np.linalg.inv(T[1]))
+    fresh.close()
+    assert seq[1].displacement == alone.displacement
+    np.testing.assert_array_equal(seq[1].q_settled, alone.q_settled)
+    np.testing.assert_array_equal(seq[1].root_settled, alone.root_settled)
+
+
+# --------------------------------------------------------------------------- resume, crashes
+
+
+def _cli(project: Path, *args: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "SOMO_ROOT"}
+    return subprocess.Popen([sys.executable, "-c", "from stages.cli import app; app()",
+                             "filter", *args], cwd=project, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def _many_cases(n: int) -> list[tuple[float, float]]:
+    rng = np.random.default_rng(0)
+    return [(float(q), float(dx)) for q, dx in zip(rng.uniform(0.012, 0.024, n),
+                                                   rng.uniform(-0.004, 0.004, n))]
+
+
+def _short_protocol(project: Path) -> None:
+    """Shorter simulated time for the process tests (the protocol's code path is the same)."""
+    text = (project / "params.yaml").read_text()
+    text = text.replace("grasp_time: 1.0 ", "grasp_time: 0.5 ").replace(
+        "push_time: 1.0 ", "push_time: 0.25").replace("chunk: 32 ", "chunk: 3  ")
+    (project / "params.yaml").write_text(text)
+
+
+@pytest.fixture
+def short_project(project, tmp_path, monkeypatch) -> Path:
+    """A copy of the project with a short protocol (separate params.yaml)."""
+    root = tmp_path / "short"
+    shutil.copytree(project, root, symlinks=True)
+    _short_protocol(root)
+    monkeypatch.delenv("SOMO_ROOT", raising=False)
+    monkeypatch.chdir(root)
+    return root
+
+
+def test_sigkill_and_rerun_equals_uninterrupted(short_project):
+    src = write_jaw_grasps(short_project, short_project / "many.parquet", _many_cases(18))
+    ref = _cli(short_project, "--grasps", str(src), "--out", "ref.parquet", "--workers", "2")
+    assert ref.wait(timeout=300) == 0, ref.stderr.read()
+    parts = short_project / ".killed.parquet.parts"
+    p = _cli(short_project, "--grasps", str(src), "--out", "killed.parquet", "--workers", "2")
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(parts.glob("unit-*.parquet"))) < 2:
+        time.sleep(0.05)
+    n_parts = len(list(parts.glob("unit-*.parquet")))
+    kids = _children(p.pid)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert 2 <= n_parts < 6, n_parts                     # killed mid-run (6 units in all)
+    assert not (short_project / "killed.parquet").exists()
+    for k in kids:                                       # orphaned workers exit by themselves
+        for _ in range(100):
+            if not Path(f"/proc/{k}").exists():
+                break
+            time.sleep(0.05)
+    again = _cli(short_project, "--grasps", str(src), "--out", "killed.parquet", "--workers",
+                 "2")
+    out, err = again.communicate(timeout=300)
+    assert again.returncode == 0, err
+    assert "resuming:" in out
+    a = pq.read_table(short_project / "ref.parquet")
+    b = pq.read_table(short_project / "killed.parquet")
+    assert a.num_rows == b.num_rows == 18
+    for c in a.column_names:
+        assert a.column(c).to_pylist() == b.column(c).to_pylist(), c
+    assert not parts.exists()
+
+
+def test_worker_killed_mid_run_is_reported_and_run_goes_on(short_project):
+    src = write_jaw_grasps(short_project, short_project / "crash.parquet", _many_cases(12))
+    p = _cli(short_project, "--grasps", str(src), "--out", "crash_out.parquet", "--workers",
+             "1")
+    parts = short_project / ".crash_out.parquet.parts"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not list(parts.glob("unit-*.parquet")):
+        time.sleep(0.05)
+    # the spawn start method's resource tracker is a child too; the worker is the busy one
+    busy = max(_children(p.pid),
+               key=lambda k: int(Path(f"/proc/{k}/stat").read_text().split()[13]))
+    os.kill(busy, signal.SIGKILL)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    t = pq.read_table(short_project / "crash_out.parquet")
+    status = t.column("sim_status").to_pylist()
+    assert t.num_rows == 12
+    assert status.count("crashed") == 1 and status.count("ok") == 11
+    i = status.index("crashed")
+    assert "SIGKILL" in t.column("sim_message")[i].as_py()
+    assert t.column("stable")[i].as_py() is False
+    assert "crashed" in err and t.column("grasp_id")[i].as_py() in err
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_inputs_exit_2_with_one_line(in_project, tmp_path):
+    # joint names that do not match the hand
+    src = write_jaw_grasps(in_project, tmp_path / "ok.parquet", [(Q_TOUCH, 0.0)])
+    sh = read_hand(in_project / "artifacts" / "hands.zarr", JAW)
+    meta = hand_meta(sh)
+    meta["joint_names"] = list(reversed(meta["joint_names"]))
+    t = pq.read_table(src)
+    bad = tmp_path / "bad_joints.parquet"
+    write_grasps(t, bad, {JAW: meta})
+    line = assert_one_error(run("filter", "--grasps", str(bad), "--out", "x.parquet"), bad.name)
+    assert "joint names" in line
+    # an object that is not in the objects store (no mesh for it)
+    nomesh = write_jaw_grasps(in_project, tmp_path / "nomesh.parquet", [(Q_TOUCH, 0.0)],
+                              object_id="somo+no_such_object")
+    line = assert_one_error(run("filter", "--grasps", str(nomesh), "--out", "x.parquet"),
+                            nomesh.name)
+    assert "somo+no_such_object" in line and "objects store" in line
+    # a hand that is not in the hands store
+    line = assert_one_error(run("filter", "--grasps", str(src), "--hand", "xhand"),
+                            "hands.zarr")
+    assert "xhand" in line
+    assert not (in_project / "x.parquet").exists()
+
+
+# --------------------------------------------------------------------------- any hand
+
+
+def _front_of_palm_grasps(sh, obj, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """n grasps: the hand half closed, the object's centroid where its fingertips meet, a
+    random rotation about that point (no hand-specific knowledge)."""
+    kin = HandKinematics(sh.kinematic_spec())
+    q = 0.5 * (sh.arrays["q_open"] + sh.arrays["q_closed"])
+    T = kin.link_poses(torch.as_tensor(q[None], dtype=torch.float32))[0].double().numpy()
+    pts = sh.arrays["link_points"][..., :3].astype(np.float64)
+    world = np.einsum("lij,lpj->lpi", T[:, :3, :3], pts) + T[:, None, :3, 3]
+    parents = set(sh.arrays["token_parent"].tolist())
+    tips = [i for i in range(len(world)) if i not in parents]
+    grip = world[tips].reshape(-1, 3).mean(0)
+    rng = np.random.default_rng(seed)
+    from scipy.spatial.transform import Rotation
+    R = Rotation.random(n, random_state=rng).as_matrix()
+    roots = np.tile(np.eye(4), (n, 1, 1))
+    roots[:, :3, :3] = R
+    roots[:, :3, 3] = np.asarray(obj.attrs["centroid"]) - R @ grip
+    return roots, np.tile(q, (n, 1))
+
+
+def _any_hand_project(tmp_path: Path, hand_dirs: dict[str, Path]) -> Path:
+    root = tmp_path / "anyhand"
+    (root / "data" / "hands").mkdir(parents=True)
+    (root / "data" / "objects" / "somo").mkdir(parents=True)
+    shutil.copy(REPO / "params.yaml", root / "params.yaml")
+    _short_protocol(root)
+    for name, d in hand_dirs.items():
+        os.symlink(d, root / "data" / "hands" / name)
+    shutil.copytree(REPO / "data" / "objects" / "somo" / "box_8cm",
+                    root / "data" / "objects" / "somo" / "box_8cm")
+    return root
+
+
+def _filter_every_hand(root: Path, monkeypatch) -> None:
+    monkeypatch.delenv("SOMO_ROOT", raising=False)
+    monkeypatch.chdir(root)
+    _ok(run("hands", "build", "--n-points", "64"))
+    _ok(run("objects", "build", "--n-points", "4096"))
+    store = root / "artifacts" / "hands.zarr"
+    obj = read_object(root / "artifacts" / "objects.zarr", "somo+box_8cm")
+    tables, metas = [], {}
+    names = sorted(p.name for p in (root / "data" / "hands").iterdir())
+    for i, name in enumerate(names):
+        sh = read_hand(store, name)
+        T, q = _front_of_palm_grasps(sh, obj, 2, seed=i)
+        tables.append(grasp_table(name, "somo+box_8cm", T, q, source="test",
+                                  source_format="synth", version="test"))
+        metas[name] = hand_meta(sh)
+    src = root / "every_hand.parquet"
+    write_grasps(pa.concat_tables(tables), src, metas)
+    for name in names:
+        r = run("filter", "--grasps", str(src), "--hand", name, "--workers", "2")
+        _ok(r)
+        out = root / "artifacts" / "filter" / f"grasps.{name}.parquet"
+        t = pq.read_table(out)
+        assert t.num_rows == 2 and set(t.column("hand").to_pylist()) == {name}
+        assert t.column("sim_status").to_pylist() == ["ok", "ok"], \
+            t.column("sim_message").to_pylist()
+        assert all(np.isfinite(t.column("displacement").to_pylist()))
+        q_set = np.array(t.column("q_settled").to_pylist())
+        assert q_set.shape == (2, len(metas[name]["joint_names"]))
+        assert np.isfinite(q_set).all()
+
+
+@pytest.mark.skipif(not SHARED_HANDS.exists(), reason="../shared/assets/hands is absent")
+def test_every_shared_hand_runs(tmp_path, monkeypatch):
+    hands = {p.name: p for p in sorted(SHARED_HANDS.iterdir()) if p.is_dir()}
+    assert len(hands) >= 8
+    _filter_every_hand(_any_hand_project(tmp_path, hands), monkeypatch)
+
+
+def test_a_hand_never_seen_runs(tmp_path, monkeypatch):
+    made = tmp_path / "made"
+    a = write_hand(remove_finger(preset("four_finger"), 1, name="odd_three"), made / "odd_three")
+    b = write_hand(change_phalanges(preset("three_finger"), 1, name="long_three"),
+                   made / "long_three")
+    _filter_every_hand(_any_hand_project(tmp_path, {"odd_three": a.parent,
+                                                  "long_three": b.parent}),
+                       monkeypatch)
