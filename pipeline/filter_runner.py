@@ -122,7 +122,10 @@ def _worker_main(slot: int, protocol: dict, inbox, outbox, current, log_path: st
             current[2 * slot + 1] = int(row)
             try:
                 r = world.test(unit.q_start[i], unit.q_target[i], unit.object_pose[i])
-                res = RowResult(int(row), "ok", "", r)
+                note = "" if r.exited_at is None else (
+                    f"object out of the hand's reach for good at t = {r.exited_at:.2f} s: the "
+                    "rest of its flight integrated, q/root_settled taken then")
+                res = RowResult(int(row), "ok", note, r)
             except Exception as e:
                 tb = traceback.format_exception_only(type(e), e)[-1].strip()
                 res = RowResult(int(row), "error", tb[:500])

@@ -125,10 +125,14 @@ def _origin(translation: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PhysicsHand:
-    """A written simulator URDF. ``urdf``: its path; ``joint_names``: the hand's moving joints."""
+    """A written simulator URDF. ``urdf``: its path; ``joint_names``: the hand's moving joints;
+    ``reach``: m, an upper bound of the distance of any collision point from the root frame's
+    origin over every joint configuration (sum of joint offsets and prismatic travel along
+    each chain + the link's own extent)."""
 
     urdf: Path
     joint_names: tuple[str, ...]
+    reach: float
 
 
 def physics_hand_urdf(hand: HandModel, cache_dir: Path, max_hull_vertices: int = 64
@@ -138,6 +142,7 @@ def physics_hand_urdf(hand: HandModel, cache_dir: Path, max_hull_vertices: int =
     cache_dir = Path(cache_dir)
     meshes = MeshCache(MeshResolver(hand.source.hand_dir, hand.source.urdf_path))
     links = []
+    extent: dict[str, float] = {}
     for link in hand.robot.links:
         shapes = link.collisions or link.visuals
         out: list[Shape] = []
@@ -152,6 +157,8 @@ def physics_hand_urdf(hand: HandModel, cache_dir: Path, max_hull_vertices: int =
             else:
                 path, _ = _hull_file(m, cache_dir / "hulls", max_hull_vertices)   # hull already in link frame
                 out.append(Shape(Geometry("mesh", filename=path.as_posix()), np.eye(4), s.line))
+        extent[link.name] = max((float(np.linalg.norm(m.vertices, axis=1).max())
+                                 for m in pieces), default=0.0)
         inertial = link.inertial
         if inertial is None or not inertial.mass > 0:
             mass, com, I = _mass_properties(pieces, HAND_DENSITY) if pieces else (0.0, None, None)
@@ -182,7 +189,21 @@ def physics_hand_urdf(hand: HandModel, cache_dir: Path, max_hull_vertices: int =
         tmp = path.with_suffix(".urdf.tmp")
         tmp.write_text(text)
         tmp.replace(path)
-    return PhysicsHand(path, hand.joint_names)
+    return PhysicsHand(path, hand.joint_names, _reach(hand, extent))
+
+
+def _reach(hand: HandModel, extent: dict[str, float]) -> float:
+    """Upper bound of |p| over the hand's collision points and configurations (triangle
+    inequality along each chain; rotations about a joint do not change lengths)."""
+    offset = {hand.robot.root: 0.0}
+    stack = [hand.robot.root]
+    while stack:
+        n = stack.pop()
+        for j in hand.robot.child_joints(n):
+            travel = max(abs(j.lower), abs(j.upper)) if j.type == "prismatic" else 0.0
+            offset[j.child] = offset[n] + float(np.linalg.norm(j.origin[:3, 3])) + travel
+            stack.append(j.child)
+    return max(offset[n] + extent.get(n, 0.0) for n in offset)
 
 
 @dataclass(frozen=True)
@@ -201,6 +222,11 @@ class ObjectBody:
     com: np.ndarray
     inertia_diagonal: np.ndarray
     inertia_rotation: np.ndarray
+
+    @property
+    def radius(self) -> float:
+        """m, largest distance of a collision vertex from the centre of mass."""
+        return max(float(np.linalg.norm(v - self.com, axis=1).max()) for v in self.parts)
 
 
 def object_body_parts(hull_vertices: np.ndarray, hull_faces: np.ndarray,

@@ -46,7 +46,8 @@ from pipeline.physics_assets import ObjectBody, PhysicsHand
 PUSH_ORDER = ("+x", "+y", "+z", "-x", "-y", "-z")
 _PUSH_DIRS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
                       dtype=np.float64)
-PROTOCOL_VERSION = 1     # bump when the simulation code changes what a test computes
+PROTOCOL_VERSION = 1
+CLEARANCE_MARGIN = 0.02  # m added to hand reach + object radius (collision margins, safety)     # bump when the simulation code changes what a test computes
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,7 @@ class Protocol:
     object_damping: float = 0.0       # linear and angular damping of the object
     max_displacement: float = 0.02    # m, stable if end − start ≤ this
     max_drift: float = 0.05           # m, dataset mode: end − initial ≤ this as well
+    early_exit: bool = True           # stop once the object has left the hand's reach for good
 
     @classmethod
     def from_dict(cls, d: dict) -> Protocol:
@@ -125,6 +127,7 @@ class TestResult:
     q_settled: np.ndarray
     root_settled: np.ndarray
     contacts: int                      # hand links touching the object at the end
+    exited_at: float | None = None     # s: the early exit (object out of reach for good)
 
 
 def _quat_xyzw(R: np.ndarray) -> list[float]:
@@ -152,8 +155,10 @@ class StabilityWorld:
             self.client = bc.BulletClient(connection_mode=p.DIRECT)
             c = self.client
             c.setGravity(0, 0, 0)
-            c.setPhysicsEngineParameter(fixedTimeStep=protocol.dt / protocol.substeps,
-                                        numSubSteps=0,
+            # pybullet's own substeps keep an external force for every substep of a step
+            # (measured: identical to stepping dt/substeps by hand and re-applying it)
+            c.setPhysicsEngineParameter(fixedTimeStep=protocol.dt,
+                                        numSubSteps=protocol.substeps,
                                         numSolverIterations=protocol.solver_iterations,
                                         deterministicOverlappingPairs=1)
             self.hand = c.loadURDF(str(hand.urdf), useFixedBase=True,
@@ -190,6 +195,8 @@ class StabilityWorld:
                          angularDamping=protocol.object_damping,
                          localInertiaDiagonal=obj.inertia_diagonal.tolist())
         self.mass = obj.mass
+        # beyond this distance of its COM from the root, the object cannot touch the hand
+        self.clearance = hand.reach + obj.radius + CLEARANCE_MARGIN
         self.state = c.saveState()
 
     def close(self) -> None:
@@ -211,8 +218,15 @@ class StabilityWorld:
         Args:
             q_start, q_target: (J,) outer_q / inner_q, canonical joint order.
             object_pose: (4, 4) the object frame in the hand's root frame (= inv(T_root)).
+
+        With ``protocol.early_exit`` the simulation stops once the object is out of the
+        hand's reach with a free flight that never comes back into it (checked by integrating
+        that flight exactly as the engine does: semi-implicit Euler per substep, no damping,
+        forces at the centre of mass); the displacements are then those of that flight and
+        ``q_settled`` / ``root_settled`` are taken at the moment of the exit.
         """
         c, p, pr = self.client, self.p, self.protocol
+        cid = c._client
         c.restoreState(self.state)
         for j, v in zip(self.joints, q_start):
             c.resetJointState(self.hand, j, float(v), 0.0)
@@ -222,42 +236,66 @@ class StabilityWorld:
         n_grasp = round(pr.grasp_time / pr.dt)
         n_ramp = max(1, round(pr.ramp / pr.dt))
         n_push = round(pr.push_time / pr.dt)
+        total = n_grasp + 6 * n_push
         kp = [pr.position_gain] * len(self.joints)
         kd = [pr.velocity_gain] * len(self.joints)
         q_start = np.asarray(q_start, dtype=np.float64)
         q_target = np.asarray(q_target, dtype=np.float64)
-        initial = np.array(c.getBasePositionAndOrientation(self.object)[0])
-        substeps = range(pr.substeps)
-        for step in range(n_grasp):
-            if step < n_ramp:
-                a = (step + 1) / n_ramp
-                c.setJointMotorControlArray(self.hand, self.joints, p.POSITION_CONTROL,
+        push_world = object_pose[:3, :3] @ _PUSH_DIRS.T * (pr.push_scale * self.mass)  # (3, 6)
+        forces = np.zeros((total, 3))
+        for k in range(6):
+            forces[n_grasp + k * n_push:n_grasp + (k + 1) * n_push] = push_world[:, k]
+        force_lists = [push_world[:, k].tolist() for k in range(6)]
+        # the hot loop calls pybullet directly (BulletClient adds a partial() per call)
+        step, get_pose = p.stepSimulation, p.getBasePositionAndOrientation
+        push, world_frame, obj = p.applyExternalForce, p.WORLD_FRAME, self.object
+        early = pr.early_exit and pr.object_damping == 0.0
+        clear2 = (self.clearance) ** 2
+        initial = get_pose(obj, physicsClientId=cid)[0]
+        traj = np.empty((total + 1, 3))             # COM before step 0 and after every step
+        traj[0] = initial
+        exited_at = None
+        for i in range(total):
+            if i < n_ramp:
+                a = (i + 1) / n_ramp
+                p.setJointMotorControlArray(self.hand, self.joints, p.POSITION_CONTROL,
                                             targetPositions=(q_start + a * (q_target - q_start)
                                                              ).tolist(),
                                             forces=self.forces, positionGains=kp,
-                                            velocityGains=kd)
-            for _ in substeps:
-                c.stepSimulation()
-        start = np.array(c.getBasePositionAndOrientation(self.object)[0])
-        push_world = object_pose[:3, :3] @ _PUSH_DIRS.T * (pr.push_scale * self.mass)  # (3, 6)
-        disp = np.zeros(6)
-        max_d = 0.0
-        before = start
-        for k in range(6):
-            f = push_world[:, k].tolist()
-            for _ in range(n_push):
-                for _ in substeps:
-                    pos = c.getBasePositionAndOrientation(self.object)[0]
-                    c.applyExternalForce(self.object, -1, f, pos, p.WORLD_FRAME)
-                    c.stepSimulation()
-                now = np.array(c.getBasePositionAndOrientation(self.object)[0])
-                max_d = max(max_d, float(np.linalg.norm(now - start)))
-            disp[k] = float(np.linalg.norm(now - before))
-            before = now
-        end = before
+                                            velocityGains=kd, physicsClientId=cid)
+            if i >= n_grasp:
+                pos = traj[i]
+                push(obj, -1, force_lists[(i - n_grasp) // n_push], pos.tolist(), world_frame,
+                     physicsClientId=cid)
+            step(physicsClientId=cid)
+            pos = get_pose(obj, physicsClientId=cid)[0]
+            traj[i + 1] = pos
+            if early and i + 1 < total and pos[0] ** 2 + pos[1] ** 2 + pos[2] ** 2 > clear2:
+                vel = p.getBaseVelocity(obj, physicsClientId=cid)[0]
+                flight = self._free_flight(np.array(pos), np.array(vel), forces[i + 1:])
+                if np.einsum("ij,ij->i", flight[0], flight[0]).min() > clear2:
+                    traj[i + 2:] = flight[1]
+                    exited_at = (i + 1) * pr.dt
+                    break
+        start = traj[n_grasp]
+        ends = traj[n_grasp + n_push * np.arange(7)]
+        disp = np.linalg.norm(np.diff(ends, axis=0), axis=1)
+        end = traj[-1]
+        max_d = float(np.linalg.norm(traj[n_grasp:] - start, axis=1).max())
         q_end = np.array([s[0] for s in c.getJointStates(self.hand, self.joints)])
         T_obj = self._object_pose()
         contacts = {pt[3] for pt in c.getContactPoints(self.hand, self.object)}
         return TestResult(disp, float(np.linalg.norm(end - start)), max_d,
-                          float(np.linalg.norm(end - initial)), q_end, np.linalg.inv(T_obj),
-                          len(contacts))
+                          float(np.linalg.norm(end - np.asarray(initial))), q_end,
+                          np.linalg.inv(T_obj), len(contacts), exited_at)
+
+    def _free_flight(self, x0: np.ndarray, v0: np.ndarray, forces: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """The object's COM under ``forces`` (S, 3) N per remaining step and no contact:
+        (every substep's position (S·substeps, 3), every step's end position (S, 3))."""
+        sub = self.protocol.substeps
+        h = self.protocol.dt / sub
+        acc = np.repeat(forces / self.mass, sub, axis=0)
+        v = v0 + np.cumsum(acc * h, axis=0)
+        x = x0 + np.cumsum(v * h, axis=0)
+        return x, x[sub - 1::sub]

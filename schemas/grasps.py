@@ -113,7 +113,8 @@ FILTER_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
      "hand links touching the object at the end"),
     (pa.field("sim_status", pa.string(), nullable=False),
      "ok | error (an exception in the simulation) | crashed (the worker process died)"),
-    (pa.field("sim_message", pa.string(), nullable=False), "what failed, '' when ok"),
+    (pa.field("sim_message", pa.string(), nullable=False),
+     "what failed; for ok rows '' or the early-exit note (object out of reach for good)"),
     (pa.field("simulator", pa.string(), nullable=False), "engine and version, e.g. pybullet 3.2.7"),
     (pa.field("protocol_hash", pa.string(), nullable=False),
      "sha256[:16] of the protocol parameters, protocol version and simulator (metadata "
@@ -124,8 +125,10 @@ ENERGY_COLUMNS: tuple[tuple[pa.Field, str], ...] = tuple(
     (pa.field(f"energy_{k}", pa.float32(), nullable=False), doc) for k, doc in (
         ("total", "weighted sum of the terms below (synthesis params)"),
         ("fc", "force-closure residual |G n|^2 over the contacts"),
+        ("li", "DFC linear-independence penalty of the contact wrench basis"),
         ("dis", "m, sum of |sdf| at the contact points"),
         ("pen", "m, hand-into-object penetration (sum of relu(-sdf))"),
+        ("opn", "m, object surface samples inside the hand's spheres"),
         ("spen", "m, self-penetration between non-adjacent links"),
         ("joints", "rad | m, joint-limit excess"),
     ))

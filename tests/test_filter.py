@@ -374,3 +374,32 @@ def test_a_hand_never_seen_runs(tmp_path, monkeypatch):
     _filter_every_hand(_any_hand_project(tmp_path, {"odd_three": a.parent,
                                                   "long_three": b.parent}),
                        monkeypatch)
+
+
+def test_early_exit_equals_full_simulation(in_project):
+    """Stopping once the object is out of reach for good gives the full run's displacements."""
+    store = in_project / "artifacts"
+    sh = read_hand(store / "hands.zarr", JAW)
+    so = read_object(store / "objects.zarr", BOX)
+    kin = HandKinematics(sh.kinematic_spec())
+    cache = in_project / ".cache" / "physics"
+    ph = physics_hand_urdf(load_hand(in_project / "data" / "hands" / JAW), cache)
+    body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
+                             so.arrays["hull_offsets"][...], so.attrs["density"])
+    T, q = jaw_poses([(0.0, 0.0), (Q_TOUCH, 0.10), (Q_TOUCH, 0.0), (0.03, 0.0)])
+    sign = closing_signs(kin, sh.arrays["link_points"][..., :3], q, T, so.sdf(), 0.2)
+    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
+                                   0.25, 0.15)
+    runs = {}
+    for early in (False, True):
+        w = StabilityWorld(Protocol(early_exit=early), ph, body, write_parts_obj(body, cache))
+        runs[early] = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(len(q))]
+        w.close()
+    exited = [r.exited_at is not None for r in runs[True]]
+    assert exited[:2] == [True, True] and not exited[2]       # lost ones exit, the held one not
+    for a, b in zip(runs[False], runs[True]):
+        assert a.exited_at is None
+        np.testing.assert_allclose(b.push_displacement, a.push_displacement, atol=1e-9)
+        assert abs(a.displacement - b.displacement) < 1e-9
+        assert abs(a.max_displacement - b.max_displacement) < 1e-9
+        assert abs(a.drift - b.drift) < 1e-9
