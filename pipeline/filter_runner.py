@@ -44,17 +44,24 @@ class PairAssets:
 
 @dataclass
 class Unit:
-    """Grasps of one pair. ``rows``: (n,) indices of the caller's choosing; ``q_start``,
-    ``q_target``: (n, J); ``object_pose``: (n, 4, 4) object frame in the hand's root frame."""
+    """Grasps of one pair. ``rows``: (n,) indices of the caller's choosing; filled in by the
+    caller's ``prepare`` just before the unit is handed out: ``q_start``, ``q_target``:
+    (n, J); ``object_pose``: (n, 4, 4) object frame in the hand's root frame."""
 
     uid: int
     pair: tuple[str, str]
     rows: np.ndarray
-    q_start: np.ndarray
-    q_target: np.ndarray
-    object_pose: np.ndarray
+    q_start: np.ndarray | None = None
+    q_target: np.ndarray | None = None
+    object_pose: np.ndarray | None = None
+
+    @property
+    def prepared(self) -> bool:
+        return self.q_start is not None
 
     def subset(self, keep: np.ndarray) -> "Unit":
+        if not self.prepared:
+            return Unit(self.uid, self.pair, self.rows[keep])
         return Unit(self.uid, self.pair, self.rows[keep], self.q_start[keep],
                     self.q_target[keep], self.object_pose[keep])
 
@@ -150,13 +157,16 @@ class _Slot:
 
 def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], protocol: dict, *,
               workers: int, log_dir: Path,
+              prepare: Callable[[Unit], Unit],
               on_row: Callable[[int, RowResult], None],
               on_unit: Callable[[int], None]) -> None:
     """Simulate every unit's rows in ``workers`` processes.
 
-    ``on_row(uid, result)`` is called in the main process for every row (also for crashed
-    rows); ``on_unit(uid)`` once all rows of a unit have been reported. Returns when every row
-    of every unit has a result.
+    ``prepare(unit)`` returns the unit with its start/target/pose arrays; it runs in the main
+    process, ahead of need (up to ``workers`` units are kept ready while the workers simulate),
+    so the preparation overlaps the simulation. ``on_row(uid, result)`` is called in the main
+    process for every row (also for crashed rows); ``on_unit(uid)`` once all rows of a unit
+    have been reported. Returns when every row of every unit has a result.
     """
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -171,16 +181,31 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
     slots = [_Slot(ctx, i, protocol, outbox, current, log_dir)
              for i in range(min(workers, max(1, len(pending))))]
 
+    def take(i: int) -> Unit:
+        pending.rotate(-i)
+        u = pending.popleft()
+        pending.rotate(i)
+        return u if u.prepared else prepare(u)
+
     def dispatch(s: _Slot) -> None:
         if not pending:
             s.unit = None
             return
-        pick = next((i for i, u in enumerate(pending) if u.pair == s.pair), 0)
-        pending.rotate(-pick)
-        u = pending.popleft()
-        pending.rotate(pick)
+        same = [i for i, u in enumerate(pending) if u.pair == s.pair]
+        ready = [i for i in same if pending[i].prepared]
+        u = take(ready[0] if ready else same[0] if same else 0)
         s.unit, s.pair = u, u.pair
         s.inbox.put((u, assets[u.pair]))
+
+    def prefetch() -> bool:
+        """Prepare the next unprepared unit if fewer than ``workers`` are ready."""
+        if sum(u.prepared for u in pending) >= len(slots):
+            return False
+        i = next((i for i, u in enumerate(pending) if not u.prepared), None)
+        if i is None:
+            return False
+        pending[i] = prepare(pending[i])
+        return True
 
     def record(uid: int, res: RowResult) -> None:
         left = remaining.get(uid)
@@ -204,6 +229,13 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
         for s in slots:
             dispatch(s)
         while remaining:
+            try:
+                handle(outbox.get_nowait())
+                continue
+            except queue.Empty:
+                pass
+            if prefetch():
+                continue
             try:
                 handle(outbox.get(timeout=_POLL))
                 continue

@@ -31,7 +31,8 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_path
 from pipeline.errors import InputError, ParamsError, SchemaError
 from pipeline.filter_runner import PairAssets, RowResult, Unit, run_units
-from pipeline.grasp_closing import closing_signs, closing_targets, penetration_depth
+from pipeline.grasp_closing import (closing_geometry, closing_signs, closing_targets,
+                                    penetration_depth)
 from pipeline.hand_folder import content_hash
 from pipeline.hand_model import load_hand
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
@@ -60,7 +61,7 @@ PART_SCHEMA = pa.schema([
     pa.field("sim_status", pa.string(), nullable=False),
     pa.field("sim_message", pa.string(), nullable=False),
 ])
-SIGN_POINTS = 64          # surface samples per link for the closing-direction test
+SIGN_POINTS = 32          # surface samples per link for the closing-direction test
 TARGET_BATCH = 64         # grasps per batch for closing signs / penetration
 
 
@@ -225,18 +226,25 @@ def assemble(table: pa.Table, parts: list[pa.Table], protocol: Protocol, dataset
 # --------------------------------------------------------------------------- the stage
 
 
-def _targets(sh: StoredHand, obj: StoredObject, q: np.ndarray, root_pose: np.ndarray,
-             protocol: Protocol) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(sign (n, J), penetration (n,), outer_q (n, J), inner_q (n, J)) for one pair."""
+def _closer(sh: StoredHand) -> tuple[HandKinematics, Any, np.ndarray]:
+    """(kinematics, closing geometry, all surface points (L, K, 3)) of a hand, built once."""
     kin = HandKinematics(sh.kinematic_spec())
     pts = np.asarray(sh.arrays["link_points"][..., :3], dtype=np.float32)      # (L, K, 3)
     step = max(1, pts.shape[1] // SIGN_POINTS)
+    geom = closing_geometry(kin, pts[:, ::step], sh.arrays["joint_axis"], sh.attrs["joint_types"])
+    return kin, geom, pts
+
+
+def _targets(closer: tuple, sh: StoredHand, obj: StoredObject, q: np.ndarray,
+             root_pose: np.ndarray, protocol: Protocol
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(sign (n, J), penetration (n,), outer_q (n, J), inner_q (n, J)) for one pair."""
+    kin, geom, pts = closer
     sdf = obj.sdf()
     signs, pens = [], []
     for i in range(0, len(q), TARGET_BATCH):
         sl = slice(i, i + TARGET_BATCH)
-        signs.append(closing_signs(kin, pts[:, ::step], q[sl], root_pose[sl], sdf,
-                                   protocol.closing_min_cos))
+        signs.append(closing_signs(geom, q[sl], root_pose[sl], sdf, protocol.closing_min_cos))
         pens.append(penetration_depth(kin, pts, q[sl], root_pose[sl], sdf))
     sign = np.concatenate(signs) if signs else np.zeros(q.shape, np.int8)
     pen = np.concatenate(pens) if pens else np.zeros(len(q), np.float32)
@@ -375,6 +383,8 @@ def filter_grasps(grasps: Annotated[Optional[Path], typer.Option(
     stored_hands: dict[str, StoredHand] = {}
     stored_objects: dict[str, StoredObject] = {}
     physics_dir = cache
+    physics_hands: dict[str, Any] = {}
+    hull_cap = param(params, "filter.hull_vertices", int, root=root)
     t_prep = time.perf_counter()
     for pr in sorted({p for _, p, _ in todo}):
         h, o = pr
@@ -383,27 +393,30 @@ def filter_grasps(grasps: Annotated[Optional[Path], typer.Option(
         if o not in stored_objects:
             stored_objects[o] = read_object(objects_store, o)
         sh, so = stored_hands[h], stored_objects[o]
-        folder = hand_folder(sh, hands_dir, root, hands_store)
-        phand = physics_hand_urdf(load_hand(folder, h), physics_dir,
-                                  param(params, "filter.hull_vertices", int, root=root))
+        if h not in physics_hands:
+            folder = hand_folder(sh, hands_dir, root, hands_store)
+            physics_hands[h] = physics_hand_urdf(load_hand(folder, h), physics_dir, hull_cap)
         body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
                                  so.arrays["hull_offsets"][...], float(so.attrs["density"]),
-                                 param(params, "filter.hull_vertices", int, root=root))
+                                 hull_cap)
         if body.mass <= 0 or not body.parts:
             raise InputError(f"object {o!r} has no collision volume in the objects store",
                              path=objects_store,
                              fix="check its mesh (somo-data objects build reports it)")
-        assets[pr] = PairAssets(phand, body, write_parts_obj(body, physics_dir))
-        pair_units = [(uid, r) for uid, p, r in todo if p == pr]
-        rows = np.concatenate([r for _, r in pair_units])
-        q = q_matrix(table.take(pa.array(rows)))
-        sign, pen, outer, inner = _targets(sh, so, q, T_all[rows], protocol)
-        at = 0
-        for uid, r in pair_units:
-            sl = slice(at, at + len(r))
-            at += len(r)
-            units.append(Unit(uid, pr, r, outer[sl], inner[sl], np.linalg.inv(T_all[r])))
-            extras[uid] = (sign[sl], pen[sl], ids[r])
+        assets[pr] = PairAssets(physics_hands[h], body, write_parts_obj(body, physics_dir))
+        units += [Unit(uid, pr, r) for uid, p, r in todo if p == pr]
+    closers: dict[str, Any] = {}
+
+    def prepare(u: Unit) -> Unit:
+        """Closing signs, start/target joints and penetration of one unit (main process)."""
+        h, o = u.pair
+        sh, so = stored_hands[h], stored_objects[o]
+        if h not in closers:
+            closers[h] = _closer(sh)
+        q = q_matrix(table.take(pa.array(u.rows)))
+        sign, pen, outer, inner = _targets(closers[h], sh, so, q, T_all[u.rows], protocol)
+        extras[u.uid] = (sign, pen, ids[u.rows])
+        return Unit(u.uid, u.pair, u.rows, outer, inner, np.linalg.inv(T_all[u.rows]))
     t_prep = time.perf_counter() - t_prep
 
     n_todo = sum(len(u.rows) for u in units)
@@ -432,8 +445,13 @@ def filter_grasps(grasps: Annotated[Optional[Path], typer.Option(
 
     t_sim = time.perf_counter()
     if units:
-        run_units(units, assets, protocol.__dict__, workers=n_workers, log_dir=parts_dir,
-                  on_row=on_row, on_unit=on_unit)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)          # the main process shares the cores with the workers
+        try:
+            run_units(units, assets, protocol.__dict__, workers=n_workers, log_dir=parts_dir,
+                      prepare=prepare, on_row=on_row, on_unit=on_unit)
+        finally:
+            torch.set_num_threads(threads)
     bar.close()
     t_sim = time.perf_counter() - t_sim
 

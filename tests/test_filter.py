@@ -28,7 +28,7 @@ import torch
 from typer.testing import CliRunner
 
 from cli_assertions import assert_one_error
-from pipeline.grasp_closing import closing_signs, closing_targets
+from pipeline.grasp_closing import closing_geometry, closing_signs, closing_targets
 from pipeline.grasp_table import grasp_table, hand_meta
 from pipeline.hand_generator import preset, remove_finger, write_hand, change_phalanges
 from pipeline.hand_model import load_hand
@@ -152,7 +152,9 @@ def test_result_does_not_depend_on_history(in_project):
                              so.arrays["hull_offsets"][...], so.attrs["density"])
     proto = Protocol(push_time=0.3, grasp_time=0.6)
     T, q = jaw_poses([(0.035, 0.0), (Q_TOUCH, 0.0), (0.0, 0.0)])
-    sign = closing_signs(kin, sh.arrays["link_points"][..., :3], q, T, so.sdf(), 0.2)
+    geom = closing_geometry(kin, sh.arrays["link_points"][..., :3], sh.arrays["joint_axis"],
+                            sh.attrs["joint_types"])
+    sign = closing_signs(geom, q, T, so.sdf(), 0.2)
     outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
                                    0.25, 0.15)
     w = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
@@ -387,7 +389,9 @@ def test_early_exit_equals_full_simulation(in_project):
     body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
                              so.arrays["hull_offsets"][...], so.attrs["density"])
     T, q = jaw_poses([(0.0, 0.0), (Q_TOUCH, 0.10), (Q_TOUCH, 0.0), (0.03, 0.0)])
-    sign = closing_signs(kin, sh.arrays["link_points"][..., :3], q, T, so.sdf(), 0.2)
+    geom = closing_geometry(kin, sh.arrays["link_points"][..., :3], sh.arrays["joint_axis"],
+                            sh.attrs["joint_types"])
+    sign = closing_signs(geom, q, T, so.sdf(), 0.2)
     outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
                                    0.25, 0.15)
     runs = {}
