@@ -89,3 +89,55 @@ stages:
     outs:
       - artifacts/prior:
           persist: true
+
+  # The default dataset: grasps synthesised for every hand x every object, then the stability
+  # filter; `artifacts/filter/grasps.parquet` keeps every row, `stable` marks the dataset.
+  augment:
+    cmd: somo-data augment
+    deps:
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - pipeline/contact_candidates.py
+      - pipeline/grasp_energy.py
+      - pipeline/grasp_synthesis.py
+      - pipeline/grasp_table.py
+      - pipeline/kinematics.py
+      - pipeline/object_sdf.py
+      - stages/augment.py
+      - schemas/grasps.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - augment
+    outs:
+      - artifacts/augment/grasps.parquet
+
+  # A killed run resumes: finished work units stay in artifacts/filter/.grasps.parquet.parts/
+  # (not a DVC output) until the output is written. filter.workers is not a dependency: the
+  # result does not depend on it.
+  filter:
+    cmd: somo-data filter
+    deps:
+      - artifacts/augment/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - data/hands
+      - pipeline/physics_assets.py
+      - pipeline/grasp_closing.py
+      - pipeline/stability.py
+      - pipeline/filter_runner.py
+      - stages/filter.py
+      - schemas/grasps.py
+    params:
+      - hands.store
+      - hands.dir
+      - objects.store
+      - filter.input
+      - filter.out
+      - filter.chunk
+      - filter.dataset_mode
+      - filter.hull_vertices
+      - filter.protocol
+    outs:
+      - artifacts/filter/grasps.parquet

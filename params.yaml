@@ -43,6 +43,13 @@ prior:
   chunk: 8192                  # samples per Zarr chunk and per FK batch
   device: auto                 # auto (CUDA when present) | cpu | cuda
 
+augment:
+  out: artifacts/augment/grasps.parquet    # synthesised grasps (input of `filter`)
+  per_object: 8                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects)
+  copies: 4                    # --from: perturbed copies per stable seed grasp
+  device: auto                 # auto (CUDA when present) | cpu | cuda
+  synthesis: {}                # overrides of pipeline/grasp_synthesis.py SynthesisConfig (energy weights, steps, init)
+
 filter:
   input: artifacts/augment/grasps.parquet   # grasps to test (the augment stage's output)
   out: artifacts/filter/grasps.parquet      # every input row + the filter columns (`stable`)
@@ -67,7 +74,7 @@ filter:
     max_force: 20.0            # N, prismatic motor limit
     position_gain: 0.1         # pybullet POSITION_CONTROL gains (0.3 lets a 20 N jaw push through a box)
     velocity_gain: 1.0
-    joint_damping: 0.05        # required: without it light finger links push through contacts
+    joint_damping: 0.0         # pybullet jointDamping is explicit: 0.05 made the generated hands oscillate at 80 rad/s
     object_damping: 0.0        # object linear/angular damping (free body, gravity off)
     max_displacement: 0.02     # m, stable if |end - start| <= this (D(R,O): 2 cm)
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)

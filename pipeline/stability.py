@@ -69,7 +69,7 @@ class Protocol:
     max_force: float = 20.0           # N, motor limit of prismatic joints
     position_gain: float = 0.1        # pybullet POSITION_CONTROL positionGain
     velocity_gain: float = 1.0        # pybullet POSITION_CONTROL velocityGain
-    joint_damping: float = 0.05       # pybullet jointDamping on every hand joint
+    joint_damping: float = 0.0        # pybullet jointDamping (explicit: > I/h destabilises light links)
     object_damping: float = 0.0       # linear and angular damping of the object
     max_displacement: float = 0.02    # m, stable if end − start ≤ this
     max_drift: float = 0.05           # m, dataset mode: end − initial ≤ this as well
