@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import typer
 
+from stages import augment as augment_stage
 from stages import filter as filter_stage
 from stages import grasps, hands, objects, prior
 
@@ -15,6 +16,7 @@ app.command("import")(grasps.import_grasps)
 app.command("export")(grasps.export_grasps)
 app.add_typer(grasps.app, name="grasps")
 app.command("prior")(prior.prior)
+app.command("augment")(augment_stage.augment)
 app.command("filter")(filter_stage.filter_grasps)
 
 

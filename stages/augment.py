@@ -1,0 +1,221 @@
+"""``somo-data augment``: the ``augment`` DVC stage — grasps made by optimisation, for any hand.
+
+From scratch (default): ``augment.per_object`` grasps of every hand in the hands store (or
+``--hand``) on every object of the objects store (or ``--object``), synthesised by
+:func:`pipeline.grasp_synthesis.synthesize` (DexGraspNet/DFC energy, automatic contact
+candidates; parameters ``augment.synthesis`` in ``params.yaml``). From seeds (``--from FILE``):
+MultiDex-style growth — ``--copies`` perturbed, re-optimised copies of each seed grasp (the
+stable rows of a filter output, or every row of a plain grasps file).
+
+Output: one grasps Parquet (``schemas/grasps.py``) with the final energy terms as
+``energy_*`` columns and ``source_format`` ``synth`` / ``augment``. Deterministic for a seed:
+each (hand, object) pair draws from its own generator, seeded by (seed, hand, object).
+The DVC pipeline runs the output through ``filter``; the dataset is the stable subset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import fields
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import typer
+from tqdm import tqdm
+
+from pipeline.errors import InputError, ParamsError, SchemaError
+from pipeline.grasp_synthesis import SynthesisConfig, augment_from_seeds, synthesize
+from pipeline.grasp_table import grasp_table, hand_meta
+from pipeline.hands_store import open_hands_store, read_hand
+from pipeline.kinematics import HandKinematics
+from pipeline.objects_store import open_objects_store, read_object
+from pipeline.params import option_or_param, param
+from schemas.grasps import ENERGY_COLUMN_NAMES, read_grasps, write_grasps
+from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty, user_path
+from stages.filter import pose_matrices, q_matrix
+
+
+def _version() -> str:
+    try:
+        v = importlib_metadata.version("somo-data")
+    except importlib_metadata.PackageNotFoundError:
+        v = "unknown"
+    return f"somo-data {v} augment/1"
+
+
+def load_config(params: dict[str, Any], root: Path) -> SynthesisConfig:
+    raw = param(params, "augment.synthesis", dict, root=root)
+    names = {f.name: f for f in fields(SynthesisConfig)}
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ParamsError(f"unknown augment.synthesis key(s) {unknown}",
+                          path=root / "params.yaml",
+                          fix="use the fields of SynthesisConfig in pipeline/grasp_synthesis.py")
+    try:
+        cfg = SynthesisConfig(**{k: type(getattr(SynthesisConfig(), k))(v)
+                                 for k, v in raw.items()})
+    except (TypeError, ValueError) as e:
+        raise ParamsError(f"bad augment.synthesis value ({e})", path=root / "params.yaml",
+                          fix="give numbers for every augment.synthesis key") from None
+    try:
+        cfg.check()
+    except InputError as e:
+        raise ParamsError(e.what, path=root / "params.yaml", fix=e.fix) from None
+    return cfg
+
+
+def pair_seed(seed: int, hand: str, object_id: str) -> int:
+    """A pair's generator seed: independent of which other pairs run (``--hand`` / ``--object``
+    give the same grasps as a full run)."""
+    d = hashlib.sha256(f"{seed}\0{hand}\0{object_id}".encode()).digest()
+    return int.from_bytes(d[:8], "little") & (2 ** 63 - 1)
+
+
+def _energy_columns(energy: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out = {}
+    for name in ENERGY_COLUMN_NAMES:
+        key = name[len("energy_"):]
+        if key in energy:
+            out[name] = np.asarray(energy[key], dtype=np.float32)
+    return out
+
+
+def _seed_groups(path: Path, hands_store: Path) -> tuple[pa.Table, dict]:
+    table, meta = read_grasps(path, hands_store)
+    if "stable" in table.column_names:
+        table = table.filter(table.column("stable"))
+        if not table.num_rows:
+            raise InputError("the seed file has no stable grasps", path=path,
+                             fix="filter more grasps first, or seed from another file")
+    return table, meta
+
+
+@reports_errors
+def augment(hand: Annotated[Optional[list[str]], typer.Option(
+                help="only these hands (repeatable) [default: every hand in the store]")] = None,
+            object_id: Annotated[Optional[list[str]], typer.Option(
+                "--object", help="only these objects (repeatable)")] = None,
+            per_object: Annotated[Optional[int], typer.Option(
+                help="grasps per (hand, object) from scratch [params: augment.per_object]")]
+            = None,
+            from_file: Annotated[Optional[Path], typer.Option(
+                "--from", help="seed grasps (a filter output: its stable rows)")] = None,
+            copies: Annotated[Optional[int], typer.Option(
+                help="perturbed copies per seed grasp with --from [params: augment.copies]")]
+            = None,
+            out: Annotated[Optional[Path], typer.Option(
+                help="output grasps Parquet [params: augment.out]")] = None,
+            seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
+            device: Annotated[Optional[str], typer.Option(
+                help="auto | cpu | cuda [params: augment.device]")] = None,
+            ) -> None:
+    """The ``augment`` stage: synthesise grasps (or grow a seed set) by energy optimisation."""
+    t0 = time.perf_counter()
+    root, params = context()
+    hands_store = param(params, "hands.store", Path, root=root)
+    objects_store = param(params, "objects.store", Path, root=root)
+    dst = user_path(out, root) if out is not None else param(params, "augment.out", Path,
+                                                             root=root)
+    seed_ = option_or_param(seed, params, "seed", int, root=root)
+    cfg = load_config(params, root)
+    dev = pick_device(device or param(params, "augment.device", str, root=root))
+    hand_names = open_hands_store(hands_store)
+    object_names = open_objects_store(objects_store)
+    for h in hand or []:
+        if h not in hand_names:
+            raise SchemaError(f"hand {h!r} is not in the hands store (it has {hand_names})",
+                              path=hands_store, fix="add its folder to data/hands/ and run "
+                                                    "`somo-data hands build`")
+    for o in object_id or []:
+        if o not in object_names:
+            raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
+                              fix="add its folder to data/objects/ and run "
+                                  "`somo-data objects build`")
+
+    jobs: list[tuple[str, str, Any]] = []   # (hand, object, None | (root_pose, q))
+    if from_file is not None:
+        m = option_or_param(copies, params, "augment.copies", int, root=root)
+        if m < 1:
+            raise ParamsError(f"--copies must be >= 1, got {m}", fix="pass a positive --copies")
+        src = user_path(from_file, root)
+        seeds, _ = _seed_groups(src, hands_store)
+        if hand:
+            seeds = seeds.filter(pc.is_in(seeds.column("hand"), pa.array(hand)))
+        if object_id:
+            seeds = seeds.filter(pc.is_in(seeds.column("object"), pa.array(object_id)))
+        if not seeds.num_rows:
+            raise InputError("no seed grasps for the chosen hands/objects", path=src,
+                             fix="choose hands/objects the file has")
+        missing = sorted(set(seeds.column("object").to_pylist()) - set(object_names))
+        if missing:
+            raise InputError(f"seed object(s) {missing[:5]} are not in the objects store",
+                             path=src, fix="add them to data/objects/ and rerun objects build")
+        hc = seeds.column("hand").to_numpy(zero_copy_only=False)
+        oc = seeds.column("object").to_numpy(zero_copy_only=False)
+        for h, o in sorted(set(zip(hc.tolist(), oc.tolist()))):
+            sub = seeds.filter(pc.and_(pc.equal(seeds.column("hand"), h),
+                                       pc.equal(seeds.column("object"), o)))
+            jobs.append((h, o, (pose_matrices(sub), q_matrix(sub))))
+        fmt, n_per, label = "augment", m, f"{m} copies per seed"
+    else:
+        n_per = option_or_param(per_object, params, "augment.per_object", int, root=root)
+        if n_per < 1:
+            raise ParamsError(f"--per-object must be >= 1, got {n_per}",
+                              fix="pass a positive --per-object")
+        for h in hand or hand_names:
+            for o in object_id or object_names:
+                jobs.append((h, o, None))
+        fmt, label = "synth", f"{n_per} per (hand, object)"
+
+    total = sum(n_per * (len(j[2][1]) if j[2] is not None else 1) for j in jobs)
+    echo(f"augment: {len(jobs)} (hand, object) pairs, {label}, {total} grasps on {dev}")
+    bar = tqdm(total=total, unit="grasp", desc="augment", disable=not stderr_is_tty(),
+               dynamic_ncols=True)
+    tables, metas, kins = [], {}, {}
+    per_hand: dict[str, list[float]] = {}
+    version = _version()
+    for h, o, seeds_arr in jobs:
+        sh = read_hand(hands_store, h)
+        if h not in kins:
+            kins[h] = HandKinematics(sh.kinematic_spec(), device=dev)
+        metas[h] = hand_meta(sh)
+        obj = read_object(objects_store, o)
+        s = pair_seed(seed_, h, o)
+        t = time.perf_counter()
+        done = [0]
+
+        def progress(k: int) -> None:
+            bar.update(k - done[0])
+            done[0] = k
+        if seeds_arr is None:
+            res = synthesize(kins[h], sh, obj, n_per, cfg, seed=s, device=dev, progress=progress)
+        else:
+            res = augment_from_seeds(kins[h], sh, obj, seeds_arr[0], seeds_arr[1], n_per, cfg,
+                                     seed=s, device=dev, progress=progress)
+        dt = time.perf_counter() - t
+        per_hand.setdefault(h, []).append(dt)
+        bar.set_postfix_str(f"{h} × {o}: {len(res) / max(dt, 1e-9):.0f} grasps/s")
+        tables.append(grasp_table(h, o, res.root_pose, res.q, source=f"augment:{fmt}",
+                                  source_format=fmt, version=version,
+                                  extra=_energy_columns(res.energy)))
+    bar.close()
+    table = pa.concat_tables(tables)
+    info = {"augment": {"mode": fmt, "seed": seed_, "n": n_per, "device": str(dev),
+                        "synthesis": {f.name: getattr(cfg, f.name) for f in fields(cfg)},
+                        "from": str(from_file) if from_file else None}}
+    write_grasps(table, dst, metas, extra=info)
+    e = {c: table.column(c).to_numpy() for c in table.column_names if c.startswith("energy_")}
+    echo(f"  wrote {table.num_rows} grasps → {dst}")
+    for h, times in per_hand.items():
+        n_h = int(np.sum(table.column("hand").to_numpy(zero_copy_only=False) == h))
+        echo(f"  {h:<24} {n_h:>6} grasps in {sum(times):6.1f} s "
+             f"({n_h / max(sum(times), 1e-9):6.1f} grasps/s)")
+    if e:
+        echo("  median energies: " + ", ".join(f"{k[7:]} {np.median(v):.4g}"
+                                                for k, v in e.items()))
+    echo(f"  total {time.perf_counter() - t0:.1f} s")

@@ -1,0 +1,121 @@
+"""The ``augment`` stage through the CLI: synthesis from scratch and from seeds writes valid
+grasps files (schema, energy columns, provenance), is deterministic for a seed, and — with the
+filter — works end to end for a hand the code has never seen. Small real inputs: generated
+hands, procedural objects, a short optimiser schedule set in the project's params.yaml."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from cli_assertions import assert_one_error
+from pipeline.hand_generator import preset, remove_finger, write_hand
+from schemas.grasps import ENERGY_COLUMN_NAMES, validate_grasps
+from stages.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+SHORT = """  synthesis:                   # test: a short schedule
+    batch_size: 16
+    n_steps: 40
+    seed_steps: 20
+"""
+
+
+def run(*args: str):
+    return CliRunner().invoke(app, list(args))
+
+
+def _ok(result) -> None:
+    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("augment") / "proj"
+    (root / "data" / "hands").mkdir(parents=True)
+    (root / "data" / "objects" / "somo").mkdir(parents=True)
+    text = (REPO / "params.yaml").read_text()
+    start = text.index("  synthesis:")
+    end = text.index("\n", start) + 1
+    text = text[:start] + SHORT + text[end:]
+    text = text.replace("grasp_time: 1.0 ", "grasp_time: 0.5 ").replace(
+        "push_time: 1.0 ", "push_time: 0.25")
+    (root / "params.yaml").write_text(text)
+    shutil.copytree(REPO / "data" / "hands" / "gen_three_finger",
+                    root / "data" / "hands" / "gen_three_finger")
+    write_hand(remove_finger(preset("four_finger"), 2, name="unseen_hand"),
+               root / "data" / "hands" / "unseen_hand")
+    for o in ("box_8cm", "sphere_8cm"):
+        shutil.copytree(REPO / "data" / "objects" / "somo" / o,
+                        root / "data" / "objects" / "somo" / o)
+    old = Path.cwd()
+    os.chdir(root)
+    try:
+        _ok(run("hands", "build", "--n-points", "128"))
+        _ok(run("objects", "build", "--n-points", "8192"))
+    finally:
+        os.chdir(old)
+    return root
+
+
+@pytest.fixture
+def in_project(project, monkeypatch) -> Path:
+    monkeypatch.delenv("SOMO_ROOT", raising=False)
+    monkeypatch.chdir(project)
+    return project
+
+
+def test_from_scratch_writes_valid_deterministic_grasps(in_project):
+    args = ("augment", "--hand", "gen_three_finger", "--object", "somo+box_8cm",
+            "--per-object", "6")
+    _ok(run(*args, "--out", "a.parquet"))
+    _ok(run(*args, "--out", "b.parquet"))
+    summary = validate_grasps(in_project / "a.parquet", in_project / "artifacts" / "hands.zarr")
+    assert summary["rows"] == 6 and summary["hands"] == {"gen_three_finger": 6}
+    a, b = pq.read_table(in_project / "a.parquet"), pq.read_table(in_project / "b.parquet")
+    assert a.column("grasp_id").to_pylist() == b.column("grasp_id").to_pylist()
+    assert set(a.column("source_format").to_pylist()) == {"synth"}
+    energies = [c for c in a.column_names if c in ENERGY_COLUMN_NAMES]
+    assert "energy_total" in energies and "energy_pen" in energies
+    assert np.isfinite(np.array(a.column("energy_total").to_pylist())).all()
+    # another seed, other grasps
+    _ok(run(*args, "--out", "c.parquet", "--seed", "7"))
+    c = pq.read_table(in_project / "c.parquet")
+    assert c.column("grasp_id").to_pylist() != a.column("grasp_id").to_pylist()
+
+
+def test_unseen_hand_synthesised_and_filtered(in_project):
+    _ok(run("augment", "--hand", "unseen_hand", "--per-object", "4", "--out", "u.parquet"))
+    t = pq.read_table(in_project / "u.parquet")
+    assert t.num_rows == 8                                      # 2 objects x 4
+    assert set(t.column("object").to_pylist()) == {"somo+box_8cm", "somo+sphere_8cm"}
+    _ok(run("filter", "--grasps", "u.parquet", "--out", "u_f.parquet", "--workers", "2"))
+    f = pq.read_table(in_project / "u_f.parquet")
+    assert f.num_rows == 8
+    assert f.column("sim_status").to_pylist() == ["ok"] * 8
+    assert f.column("grasp_id").to_pylist() == t.column("grasp_id").to_pylist()
+
+
+def test_from_seeds(in_project):
+    _ok(run("augment", "--hand", "gen_three_finger", "--object", "somo+sphere_8cm",
+            "--per-object", "4", "--out", "s.parquet"))
+    # seeds = every row of a plain grasps file (no `stable` column)
+    _ok(run("augment", "--from", "s.parquet", "--copies", "3", "--out", "s3.parquet"))
+    t = pq.read_table(in_project / "s3.parquet")
+    assert t.num_rows == 12
+    assert set(t.column("source_format").to_pylist()) == {"augment"}
+    validate_grasps(in_project / "s3.parquet", in_project / "artifacts" / "hands.zarr")
+
+
+def test_bad_inputs(in_project, tmp_path):
+    line = assert_one_error(run("augment", "--hand", "xhand"), "hands.zarr")
+    assert "xhand" in line
+    line = assert_one_error(run("augment", "--per-object", "0"), "per-object")
+    missing = tmp_path / "nope.parquet"
+    assert_one_error(run("augment", "--from", str(missing)), missing.name)
