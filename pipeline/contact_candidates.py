@@ -23,8 +23,9 @@ From the hands store (``link_points (L, K, 6)`` xyz + unit normal in each link's
   the link's area (``(radius / median radius)²``) between ``pen_min`` and ``pen_max``.
 - **Self-collision spheres**: per link up to ``spheres_per_link`` spheres of one radius inside
   the link's oriented bounding box (:func:`link_spheres`). Pairs are tested between
-  different links that are not parent–child in the token tree and whose spheres do not
-  already overlap at ``q_open`` (overlap at rest is geometry, not a collision to avoid).
+  different links that are not parent–child in the token tree, whose spheres do not already
+  overlap at ``q_open`` (overlap at rest is geometry, not a collision to avoid) and that come
+  close in some random pose (the others can never collide).
 
 All points are in link frames, metres; tensors live on the device given to
 :func:`hand_geometry`.
@@ -40,7 +41,7 @@ import torch
 
 from pipeline.errors import InputError
 from pipeline.kinematics import HandKinematics
-from pipeline.urdf_model import parse_urdf_text
+from pipeline.urdf_model import RobotSpec, parse_urdf_text
 
 _MOVE_EPS = 1e-6        # m per unit α: below this a link does not move when the hand closes
 
@@ -55,16 +56,22 @@ class HandGeometry:
     contact_link: torch.Tensor      # (C,) long, token-link index of each candidate
     contact_points: torch.Tensor    # (C, 3) link frame
     contact_normals: torch.Tensor   # (C, 3) link frame, outward unit normals
+    contact_finger: torch.Tensor    # (C,) long, finger of each candidate (-1: palm)
     pen_link: torch.Tensor          # (P,) long
     pen_points: torch.Tensor        # (P, 3) link frame
-    link_centre: torch.Tensor       # (L, 3) link frame, centre of the link's bounding sphere
-    link_bound: torch.Tensor        # (L,) m, its radius (covers every stored point)
+    pen_rows: torch.Tensor          # (R, W, 3) the same points, rows of near neighbours of one
+                                    # link (zero padded), link frame
+    pen_row_valid: torch.Tensor     # (R, W) 1 for a point, 0 for padding
+    pen_row_link: torch.Tensor      # (R,) long
+    pen_row_centre: torch.Tensor    # (R, 3) link frame, centre of the row's bounding sphere
+    pen_row_bound: torch.Tensor     # (R,) m, its radius
     sphere_link: torch.Tensor       # (S,) long
     sphere_centres: torch.Tensor    # (S, 3) link frame
     sphere_radii: torch.Tensor      # (S,) m
     sphere_pairs: torch.Tensor      # (M, 2) long, sphere indices, links not adjacent
     palm: int                       # token-link index of the palm
     fingertips: tuple[int, ...]     # token-link indices
+    n_fingers: int                  # fingers holding candidates (contact_finger 0 … n − 1)
     palm_centroid: torch.Tensor     # (3,) root frame at q_half
     palm_normal: torch.Tensor       # (3,) root frame unit vector at q_half
     reach: float                    # m, palm centroid → farthest fingertip point at q_open
@@ -98,10 +105,10 @@ def fps(points: np.ndarray, k: int) -> np.ndarray:
     return out
 
 
-def palm_index(kin: HandKinematics) -> int:
+def palm_index(kin: HandKinematics, robot: RobotSpec | None = None) -> int:
     """Token index of the palm: the first link below the root frame where the tree branches
     into ≥ 2 sub-trees holding moving joints (see the module docstring)."""
-    robot = parse_urdf_text(kin.spec.urdf)
+    robot = robot or parse_urdf_text(kin.spec.urdf)
     tokens = {n: i for i, n in enumerate(kin.spec.token_links)}
     moving: dict[str, bool] = {}
 
@@ -123,6 +130,37 @@ def palm_index(kin: HandKinematics) -> int:
     return tokens[link] if link is not None else 0
 
 
+def actuating_joints(kin: HandKinematics, closing_sign: np.ndarray,
+                     robot: RobotSpec | None = None) -> np.ndarray:
+    """(L,) per token link the index (canonical order) of the nearest joint above it that has a
+    closing direction (``closing_sign ≠ 0``), -1 when none: the joint that presses the link
+    onto an object."""
+    robot = robot or parse_urdf_text(kin.spec.urdf)
+    index = {n: i for i, n in enumerate(kin.spec.joint_names)}
+    above = {j.child: j for j in robot.joints}
+    out = np.full(len(kin.spec.token_links), -1, dtype=np.int64)
+    for l, name in enumerate(kin.spec.token_links):
+        j = above.get(name)
+        while j is not None:
+            if j.name in index and closing_sign[index[j.name]] != 0:
+                out[l] = index[j.name]
+                break
+            j = above.get(j.parent)
+    return out
+
+
+def finger_roots(token_parent: np.ndarray, palm: int) -> np.ndarray:
+    """(L,) for each token link the palm's child it hangs from (its finger), -1 for the palm and
+    links not below it."""
+    out = np.full(len(token_parent), -1, dtype=np.int64)
+    for l in range(len(token_parent)):
+        a = l
+        while a >= 0 and token_parent[a] != palm:
+            a = token_parent[a]
+        out[l] = a if a >= 0 and l != palm else -1
+    return out
+
+
 def _link_depths(token_parent: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """(L,) number of moving token links on the path from each link up to (and including)
     itself."""
@@ -136,6 +174,20 @@ def _link_depths(token_parent: np.ndarray, moving: np.ndarray) -> np.ndarray:
 def _world(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     """T: (L, 4, 4), pts: (L, K, 3) link frame → (L, K, 3) in T's frame."""
     return torch.einsum("lij,lkj->lki", T[:, :3, :3], pts) + T[:, None, :3, 3]
+
+
+def spatial_groups(points: np.ndarray, width: int) -> list[np.ndarray]:
+    """Split points (n, 3) into groups of ≤ width near neighbours (recursive median split
+    along the widest axis) → index arrays."""
+    def split(idx: np.ndarray) -> list[np.ndarray]:
+        if len(idx) <= width:
+            return [idx]
+        p = points[idx]
+        ax = int(np.argmax(p.max(0) - p.min(0)))
+        order = idx[np.argsort(p[:, ax], kind="stable")]
+        half = len(order) // 2
+        return split(order[:half]) + split(order[half:])
+    return split(np.arange(len(points)))
 
 
 def link_spheres(pts: np.ndarray, k: int, shrink: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
@@ -165,7 +217,9 @@ def link_spheres(pts: np.ndarray, k: int, shrink: float = 0.9) -> tuple[np.ndarr
 def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
                   contacts_min: int = 4, contacts_max: int = 12, contacts_palm: int = 6,
                   contact_cos: float = 0.4, pen_min: int = 32, pen_max: int = 128,
-                  spheres_per_link: int = 8, device: str | torch.device = "cpu",
+                  spheres_per_link: int = 8, pair_samples: int = 512,
+                  pair_margin: float = 0.005, row_width: int = 16,
+                  device: str | torch.device = "cpu",
                   dtype: torch.dtype = torch.float32) -> HandGeometry:
     """Derive contact candidates, penetration points and self-collision spheres.
 
@@ -178,6 +232,10 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
             candidate's normal and its closing motion (palm: the palm normal).
         pen_min/pen_max: penetration points per link (scaled with link area).
         spheres_per_link: self-collision spheres per link.
+        row_width: penetration points per row (rows of near neighbours, culled together).
+        pair_samples / pair_margin: sphere pairs are kept only if they come within
+            ``pair_margin`` m of each other in one of ``pair_samples`` uniformly random poses
+            (seeded; pairs that cannot meet cost time and nothing else).
 
     Returns:
         :class:`HandGeometry` on ``device``.
@@ -192,25 +250,37 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     parent = np.asarray(arrays["token_parent"], dtype=np.int64)
     q_open = torch.as_tensor(np.asarray(arrays["q_open"]), dtype=torch.float64)
     q_closed = torch.as_tensor(np.asarray(arrays["q_closed"]), dtype=torch.float64)
+    sign = np.asarray(arrays["closing_sign"], dtype=np.int64)
     spec = kin.spec
     k64 = HandKinematics(spec, device="cpu", dtype=torch.float64)
-    palm = palm_index(kin)
+    robot = parse_urdf_text(spec.urdf)
+    palm = palm_index(kin, robot)
+    act = actuating_joints(kin, sign, robot)                         # (L,)
 
-    eps = 1e-2
-    alphas = torch.tensor([0.5, 0.5 - eps, 0.5 + eps, 0.0], dtype=torch.float64)
-    q = q_open + alphas[:, None] * (q_closed - q_open)               # (4, J)
+    q_half = q_open + 0.5 * (q_closed - q_open)
+    used = np.unique(act[act >= 0])
+    eps = 1e-3
+    q = q_half.repeat(2 * len(used) + 2, 1)
+    q[-1] = q_open
+    for i, j in enumerate(used):                                     # each joint alone, closing
+        q[2 * i, j] += eps * sign[j]
+        q[2 * i + 1, j] -= eps * sign[j]
     with torch.no_grad():
-        T = k64.link_poses(q)                                        # (4, L, 4, 4) root frame
+        T = k64.link_poses(q, mimic=False)                           # (2U + 2, L, 4, 4) root
     P = torch.as_tensor(pts)
     N = torch.as_tensor(nrm)
     Tp_inv = torch.linalg.inv(T[:, palm])                             # palm frame per pose
-    in_palm = Tp_inv[:, None] @ T                                     # (4, L, 4, 4)
-    w = [_world(in_palm[i], P).numpy() for i in range(3)]
-    v = (w[2] - w[1]) / (2 * eps)                                    # (L, K, 3) palm frame
-    n_half = torch.einsum("lij,lkj->lki", in_palm[0, :, :3, :3], N).numpy()
+    in_palm = (Tp_inv[:, None] @ T).numpy()                          # (2U + 2, L, 4, 4)
+    v = np.zeros_like(pts)                                           # (L, K, 3) palm frame
+    for l in np.flatnonzero(act >= 0):
+        i = int(np.searchsorted(used, act[l]))
+        a, b = in_palm[2 * i, l], in_palm[2 * i + 1, l]
+        v[l] = ((pts[l] @ a[:3, :3].T + a[:3, 3]) - (pts[l] @ b[:3, :3].T + b[:3, 3])) / (2 * eps)
+    n_half = nrm @ np.transpose(in_palm[-2, :, :3, :3], (0, 2, 1))   # (L, K, 3) palm frame
     speed = np.linalg.norm(v, axis=-1)                               # (L, K)
     moving = speed.max(axis=1) > _MOVE_EPS
     moving[palm] = False
+    T = T[[-2, -1]]                                                  # q_half, q_open
     has_child = np.zeros(L, dtype=bool)
     has_child[parent[parent >= 0]] = True
     tips = tuple(int(i) for i in np.flatnonzero(moving & ~has_child))
@@ -220,7 +290,7 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
                          fix="give the hand joints that close, or rebuild the hands store")
 
     root_half = _world(T[0], P).numpy()                              # (L, K, 3) root frame
-    root_open = _world(T[3], P).numpy()
+    root_open = _world(T[1], P).numpy()
     palm_c = root_half[palm].mean(0)
     tip_c = np.stack([root_half[i].mean(0) for i in tips]).mean(0)
     pn = tip_c - palm_c
@@ -230,7 +300,7 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     pn /= np.linalg.norm(pn)
     palm_open_c = root_open[palm].mean(0)
     reach = float(max(np.linalg.norm(root_open[i] - palm_open_c, axis=1).max() for i in tips))
-    pn_palm = (Tp_inv[0, :3, :3].numpy() @ pn)                       # palm normal, palm frame
+    pn_palm = Tp_inv[-2, :3, :3].numpy() @ pn                        # palm normal, palm frame
 
     depth = _link_depths(parent, moving)
     dmax = max(int(depth.max()), 1)
@@ -256,18 +326,33 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
         r_l = float(arrays["link_radius"][l])
         n_pen = int(np.clip(round(pen_min * (r_l / max(med_r, 1e-9)) ** 2), pen_min, pen_max))
         sel = fps(pts[l], n_pen)
-        p_link.append(np.full(len(sel), l))
-        p_idx.append(sel)
+        for g in spatial_groups(pts[l, sel], row_width):
+            p_link.append(np.full(len(g), l))
+            p_idx.append(sel[g])
         c, r = link_spheres(pts[l], spheres_per_link)
         s_link.append(np.full(len(c), l))
         s_c.append(c)
         s_r.append(r)
     c_link_a, c_idx_a = np.concatenate(c_link), np.concatenate(c_idx)
+    root_of = finger_roots(parent, palm)                             # (L,)
+    roots = sorted({int(root_of[l]) for l in c_link_a if root_of[l] >= 0})
+    c_finger = np.array([roots.index(root_of[l]) if root_of[l] >= 0 else -1 for l in c_link_a],
+                        dtype=np.int64)
     p_link_a, p_idx_a = np.concatenate(p_link), np.concatenate(p_idx)
+    rows = np.zeros((len(p_idx), row_width, 3))
+    valid = np.zeros((len(p_idx), row_width))
+    for r, (l, idx) in enumerate(zip(p_link, p_idx)):
+        rows[r, :len(idx)] = pts[l[0], idx]
+        valid[r, :len(idx)] = 1.0
+    row_link = np.array([l[0] for l in p_link], dtype=np.int64)
+    row_centre = np.stack([0.5 * (pts[l[0], i].min(0) + pts[l[0], i].max(0))
+                           for l, i in zip(p_link, p_idx)])
+    row_bound = np.array([np.linalg.norm(pts[l[0], i] - c, axis=1).max()
+                          for l, i, c in zip(p_link, p_idx, row_centre)])
     s_link_a, s_c_a, s_r_a = np.concatenate(s_link), np.concatenate(s_c), np.concatenate(s_r)
 
     # sphere pairs: different, non-adjacent links, not overlapping at the open pose
-    Ts = T[3][torch.as_tensor(s_link_a)]                             # (S, 4, 4)
+    Ts = T[1][torch.as_tensor(s_link_a)]                             # (S, 4, 4)
     c_open = (torch.einsum("sij,sj->si", Ts[:, :3, :3], torch.as_tensor(s_c_a))
               + Ts[:, :3, 3]).numpy()
     li, lj = s_link_a[:, None], s_link_a[None, :]
@@ -277,20 +362,29 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     a, b = np.nonzero(gap < 0)
     overlap[s_link_a[a], s_link_a[b]] = True
     ok = (li < lj) & ~adjacent & ~overlap[li, lj]
-    pairs = np.argwhere(ok)
-
-    centre = 0.5 * (pts.min(axis=1) + pts.max(axis=1))               # (L, 3)
-    bound = np.linalg.norm(pts - centre[:, None], axis=-1).max(axis=1)
+    # … and able to meet: overlapping (within pair_margin) in some uniformly random pose
+    gen = torch.Generator().manual_seed(0)
+    lo, hi = k64.lower, k64.upper
+    qr = lo + (hi - lo) * torch.rand(pair_samples, len(lo), generator=gen, dtype=torch.float64)
+    with torch.no_grad():
+        Tr = k64.link_poses(k64.apply_mimic(qr))[:, torch.as_tensor(s_link_a)]   # (N, S, 4, 4)
+    cr = (Tr[..., :3, :3] @ torch.as_tensor(s_c_a)[None, :, :, None])[..., 0] + Tr[..., :3, 3]
+    meet = np.zeros_like(ok)
+    for i in range(0, pair_samples, 64):
+        g = torch.cdist(cr[i:i + 64], cr[i:i + 64]).numpy() - (s_r_a[:, None] + s_r_a[None])
+        meet |= (g < pair_margin).any(axis=0)
+    pairs = np.argwhere(ok & meet)
 
     def t(x: np.ndarray, long: bool = False) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.long if long else dtype, device=device)
 
     return HandGeometry(
         contact_link=t(c_link_a, True), contact_points=t(pts[c_link_a, c_idx_a]),
-        contact_normals=t(nrm[c_link_a, c_idx_a]),
+        contact_normals=t(nrm[c_link_a, c_idx_a]), contact_finger=t(c_finger, True),
         pen_link=t(p_link_a, True), pen_points=t(pts[p_link_a, p_idx_a]),
-        link_centre=t(centre), link_bound=t(bound),
+        pen_rows=t(rows), pen_row_valid=t(valid), pen_row_link=t(row_link, True),
+        pen_row_centre=t(row_centre), pen_row_bound=t(row_bound),
         sphere_link=t(s_link_a, True), sphere_centres=t(s_c_a), sphere_radii=t(s_r_a),
-        sphere_pairs=t(pairs, True), palm=palm, fingertips=tips,
+        sphere_pairs=t(pairs, True), palm=palm, fingertips=tips, n_fingers=len(roots),
         palm_centroid=t(palm_c), palm_normal=t(pn), reach=reach,
         q_open=t(q_open.numpy()), q_closed=t(q_closed.numpy()))

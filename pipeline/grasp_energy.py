@@ -18,139 +18,96 @@ from pipeline.contact_candidates import HandGeometry
 SDF = Callable[[torch.Tensor], torch.Tensor]
 
 
-class _PointSDF(torch.autograd.Function):
-    """Channel 0 of a (1, 4, X, Y, Z) volume at points inside it (trilinear); the backward
-    returns channels 1–3 (the precomputed gradient) instead of differentiating the
-    interpolation."""
-
-    @staticmethod
-    def forward(ctx, p: torch.Tensor, vol: torch.Tensor, origin: torch.Tensor,
-                extent: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        u = (p - origin) / extent * 2 - 1
-        grid = u[:, [2, 1, 0]].reshape(1, -1, 1, 1, 3).to(vol.dtype)
-        s = torch.nn.functional.grid_sample(vol, grid, mode="bilinear", padding_mode="border",
-                                            align_corners=True).reshape(4, -1).to(p.dtype)
-        ctx.save_for_backward(s[1:].T)
-        return s[0]
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
-        grad, = ctx.saved_tensors
-        return g[:, None] * grad, None, None, None
+TERMS = ("fc", "li", "align", "dis", "pen", "opn", "spen", "joints")
 
 
-class GradientSDF:
-    """A signed-distance grid queried like :class:`~pipeline.object_sdf.SDFGrid` (same values:
-    trilinear inside the grid, plus the distance to the grid's box outside it; m, object
-    frame, + outside), whose gradient is the trilinearly interpolated central-difference
-    gradient of the grid, sampled together with the value: one ``grid_sample`` of 4 channels
-    and no ``grid_sample`` backward (3–4× cheaper per point on the CPU; the gradient is
-    continuous across cells instead of piecewise constant).
+def coarse_sdf(sdf: SDF, points: torch.Tensor) -> torch.Tensor:
+    """A cheap lower-accuracy query: for an :class:`~pipeline.object_sdf.SDFGrid`, the value
+    at the nearest grid point plus the distance to the grid's box (error ≤ 0.87 spacing: the
+    field is 1-Lipschitz); any other callable is evaluated exactly. points: (..., 3) → (...)."""
+    values = getattr(sdf, "values", None)
+    if values is None:
+        return sdf(points)
+    R = torch.tensor(values.shape, device=points.device)
+    rel = (points - sdf.origin) / sdf.spacing
+    idx = torch.minimum(torch.maximum(torch.round(rel).long(), torch.zeros_like(R)), R - 1)
+    outside = (rel - rel.clamp(min=0).minimum((R - 1).to(rel.dtype))).norm(dim=-1)
+    flat = (idx[..., 0] * R[1] + idx[..., 1]) * R[2] + idx[..., 2]
+    return values.reshape(-1)[flat] + outside * sdf.spacing
 
-    values: (X, Y, Z) [x, y, z] m; origin: (3,) m; spacing: m.
-    """
 
-    def __init__(self, values: torch.Tensor, origin: torch.Tensor, spacing: float) -> None:
-        gx, gy, gz = torch.gradient(values, spacing=float(spacing))
-        self.vol = torch.stack([values, gx, gy, gz])[None].contiguous()   # (1, 4, X, Y, Z)
-        self.origin = origin
-        self.spacing = float(spacing)
-        R = torch.tensor(values.shape, dtype=origin.dtype, device=origin.device)
-        self.extent = (R - 1) * self.spacing
+def _rows(link: torch.Tensor, L: int, width: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Lay points out in rows of ``width`` points of one link each (a big link takes several
+    rows). link: (P,) → (slot (P,) of each point in the flattened rows, row_link (R,), R)."""
+    order = torch.argsort(link, stable=True)
+    sl = link[order]
+    counts = torch.bincount(sl, minlength=L)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(link.numel(), device=link.device) - start[sl]   # position in its link
+    rows_per = (counts + width - 1) // width
+    row0 = torch.cumsum(rows_per, 0) - rows_per
+    slot = torch.empty_like(link)
+    slot[order] = (row0[sl] + rank // width) * width + rank % width
+    row_link = torch.repeat_interleave(torch.arange(L, device=link.device), rows_per)
+    return slot, row_link, int(rows_per.sum())
 
-    @classmethod
-    def from_grid(cls, grid) -> "GradientSDF":
-        """From an :class:`~pipeline.object_sdf.SDFGrid`."""
-        return cls(grid.values, grid.origin, grid.spacing)
 
-    def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        """points: (..., 3) m → (...) signed distance, m."""
-        shape = points.shape[:-1]
-        p = points.reshape(-1, 3)
-        org, ext = self.origin.to(p.dtype), self.extent.to(p.dtype)
-        lo = org.expand_as(p)
-        clamped = torch.minimum(torch.maximum(p, lo), org + ext)
-        outside = (p - clamped).norm(dim=-1)
-        inside = _PointSDF.apply(clamped, self.vol, org, ext)
-        return (inside + outside).reshape(shape)
-TERMS = ("fc", "li", "dis", "pen", "opn", "spen", "joints")
+def transform_rows(pose: torch.Tensor, rows: torch.Tensor, translate: bool = True
+                   ) -> torch.Tensor:
+    """pose: (B, R, 3, 4) one link pose per row; rows: (R, W, 3) link frame → (B, R, W, 3).
+
+    One ``bmm`` per row over the whole batch (R products of (3B × 3)·(3 × W)): 3–4× faster on
+    the CPU than R·B tiny 3×3 products, forward and backward."""
+    B, R = pose.shape[:2]
+    rot = pose[..., :3].permute(1, 0, 2, 3).reshape(R, B * 3, 3)
+    w = torch.bmm(rot, rows.transpose(1, 2)).reshape(R, B, 3, -1).permute(1, 0, 3, 2)
+    return w + pose[:, :, None, :, 3] if translate else w
 
 
 def link_points(link_pose: torch.Tensor, link: torch.Tensor, points: torch.Tensor,
-                width: int = 32) -> torch.Tensor:
+                width: int = 16, translate: bool = True) -> torch.Tensor:
     """link_pose: (B, L, 4, 4) object frame; link: (P,) token index; points: (P, 3) link frame
-    → (B, P, 3) object frame.
-
-    The points are laid out in rows of ``width`` points of one link each (a big link takes
-    several rows), so the transform is one batched matmul whose backward needs no scatter over
-    B × P 4×4 matrices (5× faster on the CPU than indexing the poses per point).
-    """
+    → (B, P, 3) object frame (``translate=False``: rotated only, for normals)."""
     B, L = link_pose.shape[:2]
-    P = link.numel()
-    order = torch.argsort(link, stable=True)
-    sl = link[order]
-    counts = torch.bincount(sl, minlength=L)
-    start = torch.cumsum(counts, 0) - counts
-    rank = torch.arange(P, device=link.device) - start[sl]           # position within its link
-    rows_per = (counts + width - 1) // width
-    row0 = torch.cumsum(rows_per, 0) - rows_per
-    row = row0[sl] + rank // width                                   # (P,) sorted order
-    n_rows = int(rows_per.sum())
-    row_link = torch.repeat_interleave(torch.arange(L, device=link.device), rows_per)
-    flat = torch.empty_like(link)
-    flat[order] = row * width + rank % width
-    pad = points.new_zeros(n_rows * width, 3).index_copy(0, flat, points)
-    T = link_pose[:, :, :3].index_select(1, row_link)                # (B, R, 3, 4)
-    world = T[..., :3] @ pad.reshape(n_rows, width, 3).transpose(1, 2) + T[..., 3:]
-    return world.transpose(2, 3).reshape(B, n_rows * width, 3).index_select(1, flat)
+    slot, row_link, R = _rows(link, L, width)
+    pad = points.new_zeros(R * width, 3).index_copy(0, slot, points).reshape(R, width, 3)
+    world = transform_rows(link_pose[:, :, :3].index_select(1, row_link), pad, translate)
+    return world.reshape(B, R * width, 3).index_select(1, slot)
 
 
-def near_link_penetration(link_pose: torch.Tensor, link: torch.Tensor, points: torch.Tensor,
-                          centre: torch.Tensor, bound: torch.Tensor, sdf: SDF,
-                          margin: float = 0.005, width: int = 32) -> torch.Tensor:
-    """:func:`penetration` of the hand's points, evaluated only on links whose bounding sphere
-    reaches the object (``sdf(centre) < bound``); the others contribute exactly 0 because a
-    distance field is 1-Lipschitz.
+def row_penetration(link_pose: torch.Tensor, geom: HandGeometry, sdf: SDF,
+                    margin: float = 0.005) -> torch.Tensor:
+    """:func:`penetration` of the hand's penetration points, evaluated only on rows
+    (``geom.pen_rows``: near neighbours on one link) whose bounding sphere reaches the object
+    (``coarse_sdf(centre) < bound + margin``); the others contribute 0 because a distance field
+    is 1-Lipschitz (``margin`` m must cover :func:`coarse_sdf`'s error, 0.87 grid spacing).
 
-    link_pose: (B, L, 4, 4) object frame; link: (P,); points: (P, 3) link frame; centre: (L, 3)
-    link frame; bound: (L,) m → (B,) ``Σ relu(−sdf(p))``, m.
+    link_pose: (B, L, 4, 4) object frame → (B,) ``Σ relu(−sdf(p))``, m.
     """
-    B, L = link_pose.shape[:2]
+    B = link_pose.shape[0]
+    T = link_pose[:, :, :3].index_select(1, geom.pen_row_link)      # (B, R, 3, 4)
     with torch.no_grad():
-        c = (link_pose[:, :, :3, :3] @ centre[None, :, :, None])[..., 0] + link_pose[:, :, :3, 3]
-        near = sdf(c) < bound + margin                               # (B, L)
-    order = torch.argsort(link, stable=True)
-    sl = link[order]
-    counts = torch.bincount(sl, minlength=L)
-    start = torch.cumsum(counts, 0) - counts
-    rank = torch.arange(link.numel(), device=link.device) - start[sl]
-    rows_per = (counts + width - 1) // width
-    row0 = torch.cumsum(rows_per, 0) - rows_per
-    n_rows = int(rows_per.sum())
-    flat = (row0[sl] + rank // width) * width + rank % width
-    pad = points.new_zeros(n_rows * width, 3).index_copy(0, flat, points[order])
-    valid = torch.zeros(n_rows * width, dtype=points.dtype, device=points.device)
-    valid[flat] = 1.0
-    row_link = torch.repeat_interleave(torch.arange(L, device=link.device), rows_per)
-    b, r = torch.nonzero(near[:, row_link], as_tuple=True)           # active (grasp, row)
+        c = (T[..., :3] @ geom.pen_row_centre[None, :, :, None])[..., 0] + T[..., 3]
+        near = coarse_sdf(sdf, c) < geom.pen_row_bound + margin      # (B, R)
+    b, r = torch.nonzero(near, as_tuple=True)                        # active (grasp, row)
     out = link_pose.new_zeros(B)
     if b.numel() == 0:
         return out + 0.0 * link_pose.sum()                           # keep the graph
-    T = link_pose[b, row_link[r], :3]                                # (A, 3, 4)
-    w = T[..., :3] @ pad.reshape(n_rows, width, 3)[r].transpose(1, 2) + T[..., 3:]
-    d = sdf(w.transpose(1, 2))                                       # (A, width)
-    per_row = (torch.relu(-d) * valid.reshape(n_rows, width)[r]).sum(-1)
-    return out.index_add(0, b, per_row)
+    A = T[b, r]                                                      # (A, 3, 4)
+    w = A[:, :, :3] @ geom.pen_rows[r].transpose(1, 2) + A[:, :, 3:]  # (A, 3, W)
+    d = sdf(w.transpose(1, 2))                                       # (A, W)
+    return out.index_add(0, b, (torch.relu(-d) * geom.pen_row_valid[r]).sum(-1))
 
 
-def contact_points(link_pose: torch.Tensor, link: torch.Tensor, points: torch.Tensor
-                   ) -> torch.Tensor:
-    """Per-grasp points: link_pose (B, L, 4, 4); link (B, K) token index; points (B, K, 3) link
-    frame → (B, K, 3) object frame."""
+def contact_points(link_pose: torch.Tensor, link: torch.Tensor, points: torch.Tensor,
+                   normals: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-grasp points: link_pose (B, L, 4, 4); link (B, K) token index; points, normals
+    (B, K, 3) link frame → (points (B, K, 3), normals (B, K, 3)), object frame."""
     B, L = link_pose.shape[:2]
     T = torch.gather(link_pose[:, :, :3].reshape(B, L, 12), 1,
                      link[..., None].expand(-1, -1, 12)).reshape(B, -1, 3, 4)
-    return (T[..., :3] @ points[..., None])[..., 0] + T[..., 3]
+    R = T[..., :3]
+    return (R @ points[..., None])[..., 0] + T[..., 3], (R @ normals[..., None])[..., 0]
 
 
 def sdf_normals(sdf: SDF, x: torch.Tensor, h: float) -> torch.Tensor:
@@ -172,6 +129,13 @@ def force_closure(x: torch.Tensor, n: torch.Tensor, centre: torch.Tensor) -> tor
     force = n.sum(dim=1)
     torque = torch.cross(x - centre, n, dim=-1).sum(dim=1)
     return (force * force).sum(-1) + (torque * torque).sum(-1)
+
+
+def alignment(n_hand: torch.Tensor, n_obj: torch.Tensor) -> torch.Tensor:
+    """Hand surface facing the object at the contacts: ``Σ (1 + n_hand,i · n_obj,i)``, 0 when
+    each contact's outward hand normal is opposite the object's outward normal (the finger
+    presses squarely), up to 2 per contact. n_hand, n_obj: (B, K, 3) unit → (B,)."""
+    return (1.0 + (n_hand * n_obj).sum(-1)).sum(-1)
 
 
 def linear_independence(x: torch.Tensor, centre: torch.Tensor, eps: float = 0.01
@@ -219,16 +183,14 @@ def self_penetration(centres: torch.Tensor, radii: torch.Tensor, pairs: torch.Te
     """Overlap of hand spheres on non-adjacent links.
 
     centres: (B, S, 3) m; radii: (S,) m; pairs: (M, 2) sphere indices →
-    (B,) ``Σ_pairs relu(rᵢ + rⱼ − ‖cᵢ − cⱼ‖)`` (dense distances, masked: faster than gathering
-    the pairs).
+    (B,) ``Σ_pairs relu(rᵢ + rⱼ − ‖cᵢ − cⱼ‖)``.
     """
-    S = centres.shape[1]
     if pairs.numel() == 0:
         return centres.new_zeros(centres.shape[0])
-    mask = torch.zeros(S, S, dtype=centres.dtype, device=centres.device)
-    mask[pairs[:, 0], pairs[:, 1]] = 1.0
-    overlap = torch.relu(radii[:, None] + radii[None, :] - torch.cdist(centres, centres))
-    return (overlap * mask).sum(dim=(1, 2))
+    a, b = pairs[:, 0], pairs[:, 1]
+    gap = (centres.index_select(1, a) - centres.index_select(1, b)).norm(dim=-1) \
+        - (radii[a] + radii[b])
+    return torch.relu(-gap).sum(-1)
 
 
 def joint_limits(q: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
@@ -264,8 +226,9 @@ def grasp_terms(link_pose: torch.Tensor, q: torch.Tensor,
         link_pose: (B, L, 4, 4) token-link poses, object frame (``kin.link_poses``).
         q: (B, J) joints (mimic applied).
         contact_index: (B, K) long indices into the candidates, or a function
-            ``(points (B, C, 3), distances (B, C)) -> (B, K)`` that chooses them from the posed
-            candidates (given detached; the optimiser's contact moves).
+            ``(link_pose (B, L, 4, 4), distances (B, C)) -> (B, K)`` that chooses them from the
+            posed candidates (given detached, :func:`coarse_sdf` distances; the optimiser's
+            contact moves).
         geom: the hand's point sets. sdf: the object's signed distance, (..., 3) → (...).
         centre: (3,) torque reference (object centroid), m. normal_step: SDF difference step, m.
         lower/upper: (J,) joint limits. obj_points: (O, 3) object surface samples for ``opn``.
@@ -275,21 +238,22 @@ def grasp_terms(link_pose: torch.Tensor, q: torch.Tensor,
         (terms name → (B,), the contact indices used (B, K)).
     """
     with torch.no_grad():
-        cand = link_points(link_pose.detach(), geom.contact_link, geom.contact_points)
-        d_cand = sdf(cand)                                           # (B, C)
-    if callable(contact_index):
-        contact_index = contact_index(cand, d_cand)
-    x = contact_points(link_pose, geom.contact_link[contact_index],
-                       geom.contact_points[contact_index])           # (B, K, 3)
+        if callable(contact_index):
+            lp = link_pose.detach()
+            contact_index = contact_index(
+                lp, coarse_sdf(sdf, link_points(lp, geom.contact_link, geom.contact_points)))
+    x, n_hand = contact_points(link_pose, geom.contact_link[contact_index],
+                               geom.contact_points[contact_index],
+                               geom.contact_normals[contact_index])  # (B, K, 3) each
     d_c = sdf(x)
     n = sdf_normals(sdf, x, normal_step)
     terms = {"fc": force_closure(x, n, centre), "dis": contact_distance(d_c)}
+    if "align" in need:
+        terms["align"] = alignment(n_hand, n)
     if "li" in need:
         terms["li"] = linear_independence(x, centre, li_eps)
     if "pen" in need:
-        terms["pen"] = near_link_penetration(link_pose, geom.pen_link, geom.pen_points,
-                                             geom.link_centre, geom.link_bound, sdf,
-                                             margin=2 * normal_step)
+        terms["pen"] = row_penetration(link_pose, geom, sdf, margin=2 * normal_step)
     if "spen" in need or "opn" in need:
         sc = link_points(link_pose, geom.sphere_link, geom.sphere_centres)
         if "spen" in need:

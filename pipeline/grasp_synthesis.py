@@ -43,13 +43,15 @@ from scipy.spatial import ConvexHull
 
 from pipeline.contact_candidates import HandGeometry, fps, hand_geometry
 from pipeline.errors import InputError
-from pipeline.grasp_energy import (force_closure, grasp_terms, linear_independence,
-                                   sdf_normals, total_energy)
+from pipeline.grasp_energy import (alignment, contact_points, force_closure, grasp_terms,
+                                   linear_independence, sdf_normals, total_energy)
 from pipeline.kinematics import HandKinematics
 from pipeline.object_sdf import SDFGrid
 from pipeline.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 Progress = Callable[[int], None]
+import os
+_TRACE = int(os.environ.get("SYNTH_TRACE", "0"))
 
 
 @dataclass(frozen=True)
@@ -58,12 +60,14 @@ class SynthesisConfig:
 
     batch_size: int = 256          # grasps optimised together (memory bound)
     n_steps: int = 200             # optimiser steps per batch
-    n_contacts: int = 4            # K contacts per grasp (DexGraspNet: 4)
+    contact_mode: str = "finger"   # finger: one contact per finger | any: n_contacts anywhere
+    n_contacts: int = 4            # K contacts per grasp in mode any (DexGraspNet: 4)
     # energy weights (DexGraspNet: fc 1, dis 100, pen 100, spen 10, joints 1)
     w_fc: float = 1.0
     w_li: float = 0.0              # DFC linear-independence term (off in DexGraspNet)
+    w_align: float = 1.0           # hand normal opposite the object normal at the contacts
     w_dis: float = 100.0
-    w_pen: float = 100.0
+    w_pen: float = 1000.0          # DexGraspNet: 100; 1000 halves the grasps ≥ 2 mm deep
     w_opn: float = 0.0             # object surface points inside the hand's spheres
     w_spen: float = 10.0
     w_joints: float = 1.0
@@ -72,8 +76,11 @@ class SynthesisConfig:
     step_translation: float = 0.005   # m per step at the start
     step_rotation: float = 0.02       # rot6d units (≈ rad) per step at the start
     step_joints: float = 0.02         # fraction of each joint's range per step at the start
-    step_end: float = 0.05            # last step size / first (geometric decay)
-    ema_mu: float = 0.98              # weight of the current batch's squared gradient
+    step_end: float = 0.2             # last step size / first (geometric decay)
+    ema_mu: float = 0.98              # weight of the current batch's squared gradient (rms)
+    optimizer: str = "adam"           # adam (per grasp) | rms (DexGraspNet, batch-normalised)
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.99
     temp_start: float = 18.0          # Metropolis temperature (DexGraspNet's T₀)
     temp_end: float = 1e-3
     resample_prob: float = 0.5        # per contact and step (DexGraspNet: 0.5)
@@ -103,13 +110,22 @@ class SynthesisConfig:
     seed_step_scale: float = 0.3           # start steps relative to from-scratch
 
     def weights(self) -> dict[str, float]:
-        return {"fc": self.w_fc, "li": self.w_li, "dis": self.w_dis, "pen": self.w_pen,
+        return {"fc": self.w_fc, "li": self.w_li, "align": self.w_align, "dis": self.w_dis,
+                "pen": self.w_pen,
                 "opn": self.w_opn, "spen": self.w_spen, "joints": self.w_joints}
 
     def check(self) -> None:
         """Raise :class:`InputError` for values that cannot work."""
+        if self.contact_mode not in ("finger", "any"):
+            raise InputError(f"synthesis config contact_mode = {self.contact_mode!r} is unknown",
+                             fix="use finger or any")
+        if self.optimizer not in ("rms", "adam"):
+            raise InputError(f"synthesis config optimizer = {self.optimizer!r} is unknown",
+                             fix="use rms or adam")
         for f in fields(self):
             v = getattr(self, f.name)
+            if isinstance(v, str):
+                continue
             if v < 0 or (f.name in ("batch_size", "n_contacts", "n_steps") and v < 1):
                 raise InputError(f"synthesis config {f.name} = {v} is out of range",
                                  fix="use a positive value (counts ≥ 1)")
@@ -292,14 +308,41 @@ def initial_state(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget,
 # ---- optimiser -------------------------------------------------------------------------------
 
 
-def _contact_energy(x: torch.Tensor, d: torch.Tensor, target: ObjectTarget,
-                    cfg: SynthesisConfig) -> torch.Tensor:
-    """x: (B, K, 3) contacts, d: (B, K) their distances → (B,) the contact part of E."""
+def _contact_energy(link_pose: torch.Tensor, geom: HandGeometry, c: torch.Tensor,
+                    target: ObjectTarget, cfg: SynthesisConfig) -> torch.Tensor:
+    """The contact part of E (fc, dis, align, li) for contacts c (B, K) at poses link_pose
+    (B, L, 4, 4) → (B,)."""
+    x, n_hand = contact_points(link_pose, geom.contact_link[c], geom.contact_points[c],
+                               geom.contact_normals[c])
     n = sdf_normals(target.sdf, x, target.normal_step)
-    e = cfg.w_fc * force_closure(x, n, target.centre) + cfg.w_dis * d.abs().sum(-1)
+    e = cfg.w_fc * force_closure(x, n, target.centre) + cfg.w_dis * target.sdf(x).abs().sum(-1)
+    if cfg.w_align:
+        e = e + cfg.w_align * alignment(n_hand, n)
     if cfg.w_li:
         e = e + cfg.w_li * linear_independence(x, target.centre, cfg.li_eps)
     return e
+
+
+def contact_slots(geom: HandGeometry, config: SynthesisConfig) -> torch.Tensor:
+    """(K, C) bool: the candidates each contact slot may use — one slot per finger
+    (``contact_mode = finger``) or ``n_contacts`` slots over every candidate (``any``)."""
+    C = geom.contact_link.numel()
+    if config.contact_mode == "finger" and geom.n_fingers > 0:
+        f = geom.contact_finger
+        return torch.arange(geom.n_fingers, device=f.device)[:, None] == f[None, :]
+    return torch.ones(config.n_contacts, C, dtype=torch.bool, device=geom.contact_link.device)
+
+
+def _sample_slots(logits: torch.Tensor, allowed: torch.Tensor, gen: torch.Generator
+                  ) -> torch.Tensor:
+    """logits (B, C), allowed (K, C) → (B, K): one candidate per slot, drawn with probability
+    ∝ exp(logit) among the slot's allowed candidates (Gumbel-max; noise from ``gen``)."""
+    B, C = logits.shape
+    K = allowed.shape[0]
+    u = torch.rand((B, K, C), generator=gen).to(logits.device).clamp_(1e-12, 1.0)
+    score = logits[:, None, :] - torch.log(-torch.log(u))
+    score = score.masked_fill(~allowed.to(logits.device)[None], -torch.inf)
+    return score.argmax(dim=-1)
 
 
 def _need(cfg: SynthesisConfig) -> frozenset[str]:
@@ -334,8 +377,8 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
     cfg = config
     dev = kin.device
     B = x0.shape[0]
-    K = cfg.n_contacts
-    C = geom.contact_link.numel()
+    allowed = contact_slots(geom, cfg)                               # (K, C)
+    K, C = allowed.shape
     steps = cfg.n_steps if n_steps is None else n_steps
     t0 = cfg.temp_start if temp_start is None else temp_start
     need = _need(cfg) | {"fc", "dis"}
@@ -345,22 +388,18 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
                        cfg.step_joints * rng]) * step_scale
     lo, hi = kin.lower[kin.dof_index], kin.upper[kin.dof_index]
     if contacts is None:
-        contacts = torch.randint(0, C, (B, K), generator=gen).to(dev)
+        contacts = _sample_slots(torch.zeros(B, C, device=dev), allowed, gen)
     state = {"c": contacts, "T": t0}
 
-    def choose(world: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    def choose(link_pose: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         c = state["c"]
         if state["T"] is None:
             return c
-        logits = (-d.abs() / max(cfg.contact_tau, 1e-9)).cpu()
-        prop = torch.multinomial(torch.softmax(logits, -1), K, replacement=True,
-                                 generator=gen).to(dev)
+        prop = _sample_slots(-d.abs() / max(cfg.contact_tau, 1e-9), allowed, gen)
         swap = torch.rand((B, K), generator=gen).to(dev) < cfg.resample_prob
         new = torch.where(swap, prop, c)
-        def gather(v: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-            return torch.gather(v, 1, idx[..., None].expand(-1, -1, 3))
-        e_old = _contact_energy(gather(world, c), torch.gather(d, 1, c), target, cfg)
-        e_new = _contact_energy(gather(world, new), torch.gather(d, 1, new), target, cfg)
+        e_old = _contact_energy(link_pose, geom, c, target, cfg)
+        e_new = _contact_energy(link_pose, geom, new, target, cfg)
         u = torch.rand(B, generator=gen).to(dev)
         accept = u < torch.exp((e_old - e_new) / state["T"])
         state["c"] = torch.where(accept[:, None], new, c)
@@ -368,6 +407,8 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
 
     x = x0.detach().clone()
     ema = torch.zeros(x.shape[1], device=dev)
+    m1 = torch.zeros_like(x)
+    m2 = torch.zeros_like(x)
     best_e = torch.full((B,), math.inf, device=dev)
     best_x, best_c = x.clone(), contacts.clone()
     init_terms: dict[str, torch.Tensor] = {}
@@ -383,6 +424,8 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
         with torch.no_grad():
             terms = {n: v.detach() for n, v in terms.items()}
             terms["total"] = e.detach()
+            if _TRACE and k % _TRACE == 0:
+                print(k, f"T {state['T'] or 0:.3g}", " ".join(f"{n} {v.median().item():.4g}" for n, v in terms.items()))
             if k == 0:
                 init_terms = terms
                 best_terms = {n: v.clone() for n, v in terms.items()}
@@ -394,9 +437,16 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
                 best_terms[n] = torch.where(better, v, best_terms[n])
             if last:
                 break
-            ema = cfg.ema_mu * (g * g).mean(0) + (1 - cfg.ema_mu) * ema
             s = step0 * cfg.step_end ** frac
-            x = x.detach() - s * g / (ema.sqrt() + 1e-6)
+            if cfg.optimizer == "adam":
+                b1, b2 = cfg.adam_beta1, cfg.adam_beta2
+                m1 = b1 * m1 + (1 - b1) * g
+                m2 = b2 * m2 + (1 - b2) * g * g
+                upd = (m1 / (1 - b1 ** (k + 1))) / ((m2 / (1 - b2 ** (k + 1))).sqrt() + 1e-12)
+            else:
+                ema = cfg.ema_mu * (g * g).mean(0) + (1 - cfg.ema_mu) * ema
+                upd = g / (ema.sqrt() + 1e-6)
+            x = x.detach() - s * upd
             x[:, 9:] = torch.minimum(torch.maximum(x[:, 9:], lo), hi)
             x[:, 3:9] = matrix_to_rot6d(rot6d_to_matrix(x[:, 3:9]))
     return best_x, best_c, init_terms, best_terms
