@@ -48,6 +48,7 @@ augment:
   per_object: 8                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects)
   copies: 4                    # --from: perturbed copies per stable seed grasp
   device: auto                 # auto (CUDA when present) | cpu | cuda
+  workers: 0                   # processes (one pair each at a time); 0 = every core; CUDA: 1
   synthesis: {}                # overrides of pipeline/grasp_synthesis.py SynthesisConfig (energy weights, steps, init)
 
 filter:

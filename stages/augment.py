@@ -16,8 +16,10 @@ The DVC pipeline runs the output through ``filter``; the dataset is the stable s
 from __future__ import annotations
 
 import hashlib
+import multiprocessing as mp
 import time
-from dataclasses import fields
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, fields
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -25,6 +27,7 @@ from typing import Annotated, Any, Optional
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import torch
 import typer
 from tqdm import tqdm
 
@@ -37,7 +40,7 @@ from pipeline.objects_store import open_objects_store, read_object
 from pipeline.params import option_or_param, param
 from schemas.grasps import ENERGY_COLUMN_NAMES, read_grasps, write_grasps
 from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty, user_path
-from stages.filter import pose_matrices, q_matrix
+from stages.filter import default_workers, pose_matrices, q_matrix
 
 
 def _version() -> str:
@@ -76,6 +79,44 @@ def pair_seed(seed: int, hand: str, object_id: str) -> int:
     return int.from_bytes(d[:8], "little") & (2 ** 63 - 1)
 
 
+@dataclass(frozen=True)
+class PairTask:
+    """One (hand, object) pair to synthesise (``seeds``: None, or (root_pose, q) seeds)."""
+
+    hands_store: str
+    objects_store: str
+    hand: str
+    object_id: str
+    n: int
+    config: SynthesisConfig
+    seed: int
+    device: str
+    seeds: Any = None
+
+
+_KINEMATICS: dict[tuple[str, str], HandKinematics] = {}
+
+
+def run_pair(task: PairTask) -> tuple[str, str, Any, float]:
+    """Synthesise one pair (in this process or a worker). Torch runs on one thread so that the
+    numbers do not depend on how many pairs run at once: ``--workers`` never changes the
+    output."""
+    torch.set_num_threads(1)
+    sh = read_hand(Path(task.hands_store), task.hand)
+    key = (task.hands_store, task.hand)
+    if key not in _KINEMATICS:
+        _KINEMATICS[key] = HandKinematics(sh.kinematic_spec(), device=task.device)
+    kin = _KINEMATICS[key]
+    obj = read_object(Path(task.objects_store), task.object_id)
+    t = time.perf_counter()
+    if task.seeds is None:
+        res = synthesize(kin, sh, obj, task.n, task.config, seed=task.seed, device=task.device)
+    else:
+        res = augment_from_seeds(kin, sh, obj, task.seeds[0], task.seeds[1], task.n,
+                                 task.config, seed=task.seed, device=task.device)
+    return task.hand, task.object_id, res, time.perf_counter() - t
+
+
 def _energy_columns(energy: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     out = {}
     for name in ENERGY_COLUMN_NAMES:
@@ -111,6 +152,9 @@ def augment(hand: Annotated[Optional[list[str]], typer.Option(
             out: Annotated[Optional[Path], typer.Option(
                 help="output grasps Parquet [params: augment.out]")] = None,
             seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
+            workers: Annotated[Optional[int], typer.Option(
+                help="processes, one (hand, object) pair each at a time "
+                     "[params: augment.workers; 0 = every core; CUDA: 1]")] = None,
             device: Annotated[Optional[str], typer.Option(
                 help="auto | cpu | cuda [params: augment.device]")] = None,
             ) -> None:
@@ -124,6 +168,8 @@ def augment(hand: Annotated[Optional[list[str]], typer.Option(
     seed_ = option_or_param(seed, params, "seed", int, root=root)
     cfg = load_config(params, root)
     dev = pick_device(device or param(params, "augment.device", str, root=root))
+    n_workers = option_or_param(workers, params, "augment.workers", int, root=root)
+    n_workers = n_workers if n_workers > 0 else default_workers()
     hand_names = open_hands_store(hands_store)
     object_names = open_objects_store(objects_store)
     for h in hand or []:
@@ -176,30 +222,32 @@ def augment(hand: Annotated[Optional[list[str]], typer.Option(
     echo(f"augment: {len(jobs)} (hand, object) pairs, {label}, {total} grasps on {dev}")
     bar = tqdm(total=total, unit="grasp", desc="augment", disable=not stderr_is_tty(),
                dynamic_ncols=True)
-    tables, metas, kins = [], {}, {}
+    tables, metas = [], {}
     per_hand: dict[str, list[float]] = {}
     version = _version()
-    for h, o, seeds_arr in jobs:
-        sh = read_hand(hands_store, h)
-        if h not in kins:
-            kins[h] = HandKinematics(sh.kinematic_spec(), device=dev)
-        metas[h] = hand_meta(sh)
-        obj = read_object(objects_store, o)
-        s = pair_seed(seed_, h, o)
-        t = time.perf_counter()
-        done = [0]
+    tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_per, cfg,
+                      pair_seed(seed_, h, o), str(dev), seeds_arr) for h, o, seeds_arr in jobs]
+    n_workers = 1 if dev.type == "cuda" else min(n_workers, len(tasks))
+    results: list[Any] = [None] * len(tasks)
 
-        def progress(k: int) -> None:
-            bar.update(k - done[0])
-            done[0] = k
-        if seeds_arr is None:
-            res = synthesize(kins[h], sh, obj, n_per, cfg, seed=s, device=dev, progress=progress)
-        else:
-            res = augment_from_seeds(kins[h], sh, obj, seeds_arr[0], seeds_arr[1], n_per, cfg,
-                                     seed=s, device=dev, progress=progress)
-        dt = time.perf_counter() - t
+    def done(i: int, r: tuple) -> None:
+        results[i] = r
+        h, o, res, dt = r
         per_hand.setdefault(h, []).append(dt)
-        bar.set_postfix_str(f"{h} × {o}: {len(res) / max(dt, 1e-9):.0f} grasps/s")
+        bar.update(len(res.q))
+        bar.set_postfix_str(f"{h} × {o}: {len(res.q) / max(dt, 1e-9):.1f} grasps/s")
+
+    if n_workers <= 1:
+        for i, task in enumerate(tasks):
+            done(i, run_pair(task))
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+            futures = {pool.submit(run_pair, task): i for i, task in enumerate(tasks)}
+            for f in as_completed(futures):
+                done(futures[f], f.result())
+    for h, o, res, _ in results:
+        metas[h] = hand_meta(read_hand(hands_store, h))
         tables.append(grasp_table(h, o, res.root_pose, res.q, source=f"augment:{fmt}",
                                   source_format=fmt, version=version,
                                   extra=_energy_columns(res.energy)))
