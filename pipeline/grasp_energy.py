@@ -23,8 +23,9 @@ TERMS = ("fc", "li", "align", "dis", "pen", "opn", "spen", "joints")
 
 def coarse_sdf(sdf: SDF, points: torch.Tensor) -> torch.Tensor:
     """A cheap lower-accuracy query: for an :class:`~pipeline.object_sdf.SDFGrid`, the value
-    at the nearest grid point plus the distance to the grid's box (error ≤ 0.87 spacing: the
-    field is 1-Lipschitz); any other callable is evaluated exactly. points: (..., 3) → (...)."""
+    at the nearest grid point plus the distance to the grid's box (the field is about
+    1-Lipschitz, so the error is below one grid spacing: ≤ √3/2 spacing plus the grid's own
+    non-Lipschitz slack); any other callable is evaluated exactly. points: (..., 3) → (...)."""
     values = getattr(sdf, "values", None)
     if values is None:
         return sdf(points)
@@ -80,7 +81,8 @@ def row_penetration(link_pose: torch.Tensor, geom: HandGeometry, sdf: SDF,
     """:func:`penetration` of the hand's penetration points, evaluated only on rows
     (``geom.pen_rows``: near neighbours on one link) whose bounding sphere reaches the object
     (``coarse_sdf(centre) < bound + margin``); the others contribute 0 because a distance field
-    is 1-Lipschitz (``margin`` m must cover :func:`coarse_sdf`'s error, 0.87 grid spacing).
+    is 1-Lipschitz (``margin`` m must cover :func:`coarse_sdf`'s error, below one grid spacing;
+    :func:`grasp_terms` uses two).
 
     link_pose: (B, L, 4, 4) object frame → (B,) ``Σ relu(−sdf(p))``, m.
     """
@@ -120,14 +122,56 @@ def sdf_normals(sdf: SDF, x: torch.Tensor, h: float) -> torch.Tensor:
     return g / g.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def force_closure(x: torch.Tensor, n: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """DFC force closure ``‖G vec(n)‖² = ‖Σ nᵢ‖² + ‖Σ (xᵢ − c) × nᵢ‖²`` (unit normals as
-    forces, torques about ``centre``).
+def _simplex_projection(v: torch.Tensor, total: float) -> torch.Tensor:
+    """Euclidean projection of rows of v (B, K) onto ``{μ ≥ 0, Σ μ = total}`` (sort-based)."""
+    u, _ = torch.sort(v, dim=-1, descending=True)
+    css = u.cumsum(-1) - total
+    k = torch.arange(1, v.shape[-1] + 1, device=v.device, dtype=v.dtype)
+    rho = ((u - css / k) > 0).to(v.dtype).cumsum(-1).argmax(-1, keepdim=True)
+    theta = css.gather(-1, rho) / (rho + 1).to(v.dtype)
+    return (v - theta).clamp_min(0.0)
+
+
+def contact_forces(w: torch.Tensor, force_min: float, iters: int = 10) -> torch.Tensor:
+    """Force magnitudes that best balance contact wrenches: ``argmin_λ ‖Σ λᵢ wᵢ‖²`` subject to
+    ``mean λ = 1`` and ``λᵢ ≥ force_min``, by ``iters`` accelerated projected-gradient (FISTA)
+    steps from equal forces (10 steps: within 2 % of the optimum's residual for K ≤ 5).
+
+    w: (B, K, 6) → λ (B, K), no gradient (by the envelope theorem the gradient of the minimum
+    is that of ``‖Σ λ*ᵢ wᵢ‖²`` with λ* held fixed).
+    """
+    with torch.no_grad():
+        B, K, _ = w.shape
+        M = w @ w.transpose(1, 2)                                    # (B, K, K)
+        step = 0.5 / torch.diagonal(M, dim1=1, dim2=2).sum(-1, keepdim=True).clamp_min(1e-12)
+        total = K * (1.0 - force_min)                                # Σ (λ − force_min)
+        offset = M.sum(-1) * force_min                               # M · (force_min 1)
+        mu = torch.full((B, K), total / K, dtype=w.dtype, device=w.device)
+        y, t = mu, 1.0
+        for _ in range(iters):
+            grad = 2.0 * ((M @ y[..., None])[..., 0] + offset)
+            nxt = _simplex_projection(y - step * grad, total)
+            t_next = 0.5 * (1.0 + (1.0 + 4.0 * t * t) ** 0.5)
+            y = nxt + ((t - 1.0) / t_next) * (nxt - mu)
+            mu, t = nxt, t_next
+        return mu + force_min
+
+
+def force_closure(x: torch.Tensor, n: torch.Tensor, centre: torch.Tensor,
+                  force_min: float = 1.0) -> torch.Tensor:
+    """DFC force closure ``‖G vec(λ n)‖² = ‖Σ λᵢ nᵢ‖² + ‖Σ λᵢ (xᵢ − c) × nᵢ‖²`` (torques about
+    ``centre``). ``force_min = 1``: unit forces, DFC's energy exactly; below 1 the contact
+    forces λ (mean 1, each ≥ force_min) are chosen to balance best (:func:`contact_forces`), so
+    that e.g. a thumb may push as hard as three fingers opposite it.
 
     x: (B, K, 3) contacts, m; n: (B, K, 3) unit normals; centre: (3,) m → (B,).
     """
+    torque = torch.cross(x - centre, n, dim=-1)
+    if force_min < 1.0:
+        lam = contact_forces(torch.cat([n, torque], dim=-1), force_min)[..., None]
+        n, torque = lam * n, lam * torque
     force = n.sum(dim=1)
-    torque = torch.cross(x - centre, n, dim=-1).sum(dim=1)
+    torque = torque.sum(dim=1)
     return (force * force).sum(-1) + (torque * torque).sum(-1)
 
 
@@ -211,43 +255,34 @@ def total_energy(terms: Mapping[str, torch.Tensor], weights: Mapping[str, float]
     return out
 
 
-ContactChoice = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-def grasp_terms(link_pose: torch.Tensor, q: torch.Tensor,
-                contact_index: torch.Tensor | ContactChoice, geom: HandGeometry, sdf: SDF, *,
+def grasp_terms(link_pose: torch.Tensor, q: torch.Tensor, contact_index: torch.Tensor,
+                geom: HandGeometry, sdf: SDF, *,
                 centre: torch.Tensor, normal_step: float,
                 lower: torch.Tensor, upper: torch.Tensor, obj_points: torch.Tensor | None = None,
-                li_eps: float = 0.01, need: frozenset[str] = frozenset(TERMS)
-                ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+                li_eps: float = 0.01, fc_force_min: float = 1.0,
+                need: frozenset[str] = frozenset(TERMS)
+                ) -> dict[str, torch.Tensor]:
     """Every term for a batch of posed hands.
 
     Args:
         link_pose: (B, L, 4, 4) token-link poses, object frame (``kin.link_poses``).
         q: (B, J) joints (mimic applied).
-        contact_index: (B, K) long indices into the candidates, or a function
-            ``(link_pose (B, L, 4, 4), distances (B, C)) -> (B, K)`` that chooses them from the
-            posed candidates (given detached, :func:`coarse_sdf` distances; the optimiser's
-            contact moves).
+        contact_index: (B, K) long indices into the candidates.
         geom: the hand's point sets. sdf: the object's signed distance, (..., 3) → (...).
         centre: (3,) torque reference (object centroid), m. normal_step: SDF difference step, m.
         lower/upper: (J,) joint limits. obj_points: (O, 3) object surface samples for ``opn``.
+        fc_force_min: see :func:`force_closure` (1: DFC's unit forces).
         need: the terms to compute (``fc`` and ``dis`` always are).
 
     Returns:
-        (terms name → (B,), the contact indices used (B, K)).
+        terms name → (B,).
     """
-    with torch.no_grad():
-        if callable(contact_index):
-            lp = link_pose.detach()
-            contact_index = contact_index(
-                lp, coarse_sdf(sdf, link_points(lp, geom.contact_link, geom.contact_points)))
     x, n_hand = contact_points(link_pose, geom.contact_link[contact_index],
                                geom.contact_points[contact_index],
                                geom.contact_normals[contact_index])  # (B, K, 3) each
     d_c = sdf(x)
     n = sdf_normals(sdf, x, normal_step)
-    terms = {"fc": force_closure(x, n, centre), "dis": contact_distance(d_c)}
+    terms = {"fc": force_closure(x, n, centre, fc_force_min), "dis": contact_distance(d_c)}
     if "align" in need:
         terms["align"] = alignment(n_hand, n)
     if "li" in need:
@@ -262,4 +297,4 @@ def grasp_terms(link_pose: torch.Tensor, q: torch.Tensor,
             terms["opn"] = object_penetration(obj_points, sc, geom.sphere_radii)
     if "joints" in need:
         terms["joints"] = joint_limits(q, lower, upper)
-    return terms, contact_index
+    return terms

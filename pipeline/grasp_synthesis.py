@@ -43,15 +43,14 @@ from scipy.spatial import ConvexHull
 
 from pipeline.contact_candidates import HandGeometry, fps, hand_geometry
 from pipeline.errors import InputError
-from pipeline.grasp_energy import (alignment, contact_points, force_closure, grasp_terms,
-                                   linear_independence, sdf_normals, total_energy)
+from pipeline.grasp_energy import (TERMS, alignment, coarse_sdf, contact_points,
+                                   force_closure, grasp_terms, link_points, linear_independence,
+                                   sdf_normals, total_energy)
 from pipeline.kinematics import HandKinematics
 from pipeline.object_sdf import SDFGrid
 from pipeline.rotations import matrix_to_rot6d, rot6d_to_matrix
 
 Progress = Callable[[int], None]
-import os
-_TRACE = int(os.environ.get("SYNTH_TRACE", "0"))
 
 
 @dataclass(frozen=True)
@@ -72,6 +71,7 @@ class SynthesisConfig:
     w_spen: float = 10.0
     w_joints: float = 1.0
     li_eps: float = 0.01           # eigenvalue floor of G Gᵀ (m², DFC)
+    fc_force_min: float = 1.0      # smallest contact force / mean in fc; 1: DFC unit forces
     # optimiser schedule
     step_translation: float = 0.005   # m per step at the start
     step_rotation: float = 0.02       # rot6d units (≈ rad) per step at the start
@@ -80,7 +80,7 @@ class SynthesisConfig:
     ema_mu: float = 0.98              # weight of the current batch's squared gradient (rms)
     optimizer: str = "adam"           # adam (per grasp) | rms (DexGraspNet, batch-normalised)
     adam_beta1: float = 0.9
-    adam_beta2: float = 0.99
+    adam_beta2: float = 0.9            # short memory: a penetration spike must not stall steps
     temp_start: float = 18.0          # Metropolis temperature (DexGraspNet's T₀)
     temp_end: float = 1e-3
     resample_prob: float = 0.5        # per contact and step (DexGraspNet: 0.5)
@@ -101,13 +101,13 @@ class SynthesisConfig:
     pen_max: int = 128
     spheres_per_link: int = 8
     n_object_points: int = 256        # object samples for ``opn``
-    # from seeds
-    seed_steps: int = 100
-    seed_translation_sigma: float = 0.01   # m
-    seed_rotation_sigma: float = 0.15      # rad, about the palm centroid
+    # from seeds (perturb, then re-optimise on a shorter, cooler schedule)
+    seed_steps: int = 150
+    seed_translation_sigma: float = 0.005  # m
+    seed_rotation_sigma: float = 0.1       # rad, about the palm centroid
     seed_joint_sigma: float = 0.05         # fraction of the range
-    seed_temp_start: float = 1.0
-    seed_step_scale: float = 0.3           # start steps relative to from-scratch
+    seed_temp_start: float = 0.1
+    seed_step_scale: float = 0.5           # start steps relative to from-scratch
 
     def weights(self) -> dict[str, float]:
         return {"fc": self.w_fc, "li": self.w_li, "align": self.w_align, "dis": self.w_dis,
@@ -308,6 +308,9 @@ def initial_state(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget,
 # ---- optimiser -------------------------------------------------------------------------------
 
 
+_CONTACT_TERMS = ("fc", "dis", "align", "li")
+
+
 def _contact_energy(link_pose: torch.Tensor, geom: HandGeometry, c: torch.Tensor,
                     target: ObjectTarget, cfg: SynthesisConfig) -> torch.Tensor:
     """The contact part of E (fc, dis, align, li) for contacts c (B, K) at poses link_pose
@@ -315,7 +318,8 @@ def _contact_energy(link_pose: torch.Tensor, geom: HandGeometry, c: torch.Tensor
     x, n_hand = contact_points(link_pose, geom.contact_link[c], geom.contact_points[c],
                                geom.contact_normals[c])
     n = sdf_normals(target.sdf, x, target.normal_step)
-    e = cfg.w_fc * force_closure(x, n, target.centre) + cfg.w_dis * target.sdf(x).abs().sum(-1)
+    e = cfg.w_fc * force_closure(x, n, target.centre, cfg.fc_force_min) \
+        + cfg.w_dis * target.sdf(x).abs().sum(-1)
     if cfg.w_align:
         e = e + cfg.w_align * alignment(n_hand, n)
     if cfg.w_li:
@@ -350,15 +354,42 @@ def _need(cfg: SynthesisConfig) -> frozenset[str]:
 
 
 def _evaluate(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x: torch.Tensor,
-              contacts, cfg: SynthesisConfig, need: frozenset[str]
+              contacts: torch.Tensor, cfg: SynthesisConfig, need: frozenset[str]
               ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """Terms, total energy (B,) and contact indices for states x."""
+    """(terms, total energy (B,), link poses (B, L, 4, 4)) at states x with contacts (B, K)."""
     q = kin.expand(x[:, 9:])
     poses = kin.link_poses(q, _root_pose(x))
-    terms, c = grasp_terms(poses, q, contacts, geom, target.sdf, centre=target.centre,
-                           normal_step=target.normal_step, lower=kin.lower, upper=kin.upper,
-                           obj_points=target.surface, li_eps=cfg.li_eps, need=need)
-    return terms, total_energy(terms, cfg.weights()), c
+    terms = grasp_terms(poses, q, contacts, geom, target.sdf, centre=target.centre,
+                        normal_step=target.normal_step, lower=kin.lower, upper=kin.upper,
+                        obj_points=target.surface, li_eps=cfg.li_eps,
+                        fc_force_min=cfg.fc_force_min, need=need)
+    return terms, total_energy(terms, cfg.weights()), poses
+
+
+def contact_move(link_pose: torch.Tensor, contacts: torch.Tensor, e_contacts: torch.Tensor,
+                 geom: HandGeometry, target: ObjectTarget, allowed: torch.Tensor,
+                 temperature: float, config: SynthesisConfig, gen: torch.Generator
+                 ) -> torch.Tensor:
+    """One Metropolis move of the contact indices at fixed poses (no FK).
+
+    Each contact is redrawn with probability ``resample_prob`` among its slot's candidates,
+    weighted ``exp(−|sdf| / contact_tau)`` (coarse distances); the new set is kept with
+    probability ``min(1, exp((E − E') / T))`` on the contact part of the energy.
+
+    link_pose: (B, L, 4, 4) object frame; contacts: (B, K); e_contacts: (B,) their contact
+    energy; allowed: (K, C) → (B, K) contacts.
+    """
+    cfg = config
+    B, K = contacts.shape
+    dev = contacts.device
+    d = coarse_sdf(target.sdf, link_points(link_pose, geom.contact_link, geom.contact_points))
+    prop = _sample_slots(-d.abs() / max(cfg.contact_tau, 1e-9), allowed, gen)
+    swap = torch.rand((B, K), generator=gen).to(dev) < cfg.resample_prob
+    new = torch.where(swap, prop, contacts)
+    e_new = _contact_energy(link_pose, geom, new, target, cfg)
+    u = torch.rand(B, generator=gen).to(dev)
+    accept = u < torch.exp((e_contacts - e_new) / temperature)
+    return torch.where(accept[:, None], new, contacts)
 
 
 def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: torch.Tensor,
@@ -368,8 +399,8 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
                                                dict[str, torch.Tensor], dict[str, torch.Tensor]]:
     """Anneal states x0: (B, 9 + D) (object frame) on the energy.
 
-    contacts: (B, K) initial indices (None: uniform); n_steps / temp_start override the config
-    (from seeds); step_scale multiplies the start steps.
+    contacts: (B, K) initial indices (None: uniform per slot); n_steps / temp_start override
+    the config (from seeds); step_scale multiplies the start steps.
 
     Returns (x (B, 9 + D), contacts (B, K), terms at the start, terms at the result), the result
     being each grasp's lowest-energy state.
@@ -382,61 +413,41 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
     steps = cfg.n_steps if n_steps is None else n_steps
     t0 = cfg.temp_start if temp_start is None else temp_start
     need = _need(cfg) | {"fc", "dis"}
+    w = cfg.weights()
     rng = (kin.upper - kin.lower)[kin.dof_index]
     step0 = torch.cat([torch.full((3,), cfg.step_translation, device=dev),
                        torch.full((6,), cfg.step_rotation, device=dev),
                        cfg.step_joints * rng]) * step_scale
     lo, hi = kin.lower[kin.dof_index], kin.upper[kin.dof_index]
-    if contacts is None:
-        contacts = _sample_slots(torch.zeros(B, C, device=dev), allowed, gen)
-    state = {"c": contacts, "T": t0}
-
-    def choose(link_pose: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        c = state["c"]
-        if state["T"] is None:
-            return c
-        prop = _sample_slots(-d.abs() / max(cfg.contact_tau, 1e-9), allowed, gen)
-        swap = torch.rand((B, K), generator=gen).to(dev) < cfg.resample_prob
-        new = torch.where(swap, prop, c)
-        e_old = _contact_energy(link_pose, geom, c, target, cfg)
-        e_new = _contact_energy(link_pose, geom, new, target, cfg)
-        u = torch.rand(B, generator=gen).to(dev)
-        accept = u < torch.exp((e_old - e_new) / state["T"])
-        state["c"] = torch.where(accept[:, None], new, c)
-        return state["c"]
-
+    c = contacts if contacts is not None else \
+        _sample_slots(torch.zeros(B, C, device=dev), allowed, gen)
     x = x0.detach().clone()
+    with torch.no_grad():
+        init_terms = _report(kin, geom, target, x, c, cfg)
     ema = torch.zeros(x.shape[1], device=dev)
     m1 = torch.zeros_like(x)
     m2 = torch.zeros_like(x)
     best_e = torch.full((B,), math.inf, device=dev)
-    best_x, best_c = x.clone(), contacts.clone()
-    init_terms: dict[str, torch.Tensor] = {}
-    best_terms: dict[str, torch.Tensor] = {}
+    best_x, best_c = x.clone(), c.clone()
     for k in range(steps + 1):
+        last = k == steps                 # evaluate the final state, no move
         frac = k / max(steps - 1, 1)
-        last = k == steps
-        state["T"] = None if (k == 0 or last) else t0 * (cfg.temp_end / t0) ** frac
         x.requires_grad_(not last)
-        terms, e, c = _evaluate(kin, geom, target, x, choose, cfg, need)
+        with torch.set_grad_enabled(not last):
+            terms, e, poses = _evaluate(kin, geom, target, x, c, cfg, need)
         if not last:
             g, = torch.autograd.grad(e.sum(), x)
         with torch.no_grad():
-            terms = {n: v.detach() for n, v in terms.items()}
-            terms["total"] = e.detach()
-            if _TRACE and k % _TRACE == 0:
-                print(k, f"T {state['T'] or 0:.3g}", " ".join(f"{n} {v.median().item():.4g}" for n, v in terms.items()))
-            if k == 0:
-                init_terms = terms
-                best_terms = {n: v.clone() for n, v in terms.items()}
-            better = e.detach() < best_e
-            best_e = torch.where(better, e.detach(), best_e)
+            e = e.detach()
+            better = e < best_e
+            best_e = torch.where(better, e, best_e)
             best_x = torch.where(better[:, None], x.detach(), best_x)
             best_c = torch.where(better[:, None], c, best_c)
-            for n, v in terms.items():
-                best_terms[n] = torch.where(better, v, best_terms[n])
             if last:
                 break
+            e_c = sum(w[n] * terms[n].detach() for n in _CONTACT_TERMS if w[n] and n in terms)
+            c = contact_move(poses.detach(), c, e_c, geom, target, allowed,
+                             t0 * (cfg.temp_end / t0) ** frac, cfg, gen)
             s = step0 * cfg.step_end ** frac
             if cfg.optimizer == "adam":
                 b1, b2 = cfg.adam_beta1, cfg.adam_beta2
@@ -449,7 +460,16 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
             x = x.detach() - s * upd
             x[:, 9:] = torch.minimum(torch.maximum(x[:, 9:], lo), hi)
             x[:, 3:9] = matrix_to_rot6d(rot6d_to_matrix(x[:, 3:9]))
+    with torch.no_grad():
+        best_terms = _report(kin, geom, target, best_x, best_c, cfg)
     return best_x, best_c, init_terms, best_terms
+
+
+def _report(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x: torch.Tensor,
+            contacts: torch.Tensor, cfg: SynthesisConfig) -> dict[str, torch.Tensor]:
+    """Every term (weighted or not) and ``total`` at states x with contacts (B, K)."""
+    terms, e, _ = _evaluate(kin, geom, target, x, contacts, cfg, frozenset(TERMS))
+    return {**terms, "total": e}
 
 
 # ---- entry points ----------------------------------------------------------------------------
@@ -521,6 +541,17 @@ def synthesize(kin: HandKinematics, hand, obj, n: int, config: SynthesisConfig =
     return _result(kin, parts, np.full(n, -1, dtype=np.int64))
 
 
+def nearest_contacts(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget,
+                     x: torch.Tensor, config: SynthesisConfig) -> torch.Tensor:
+    """(B, K) per contact slot the candidate nearest to the surface (smallest |sdf|) at
+    states x (B, 9 + D): where a seed grasp already touches."""
+    allowed = contact_slots(geom, config)
+    with torch.no_grad():
+        poses = kin.link_poses(kin.expand(x[:, 9:]), _root_pose(x))
+        d = target.sdf(link_points(poses, geom.contact_link, geom.contact_points)).abs()
+        return d[:, None, :].masked_fill(~allowed[None], torch.inf).argmin(-1)
+
+
 def perturb_seeds(kin: HandKinematics, geom: HandGeometry, root_pose: torch.Tensor,
                   q: torch.Tensor, config: SynthesisConfig, gen: torch.Generator
                   ) -> torch.Tensor:
@@ -579,7 +610,9 @@ def augment_from_seeds(kin: HandKinematics, hand, obj, root_pose: np.ndarray, q:
         rp = torch.as_tensor(root_pose[sel], dtype=torch.float32, device=dev)
         qq = kin.apply_mimic(torch.as_tensor(q[sel], dtype=torch.float32, device=dev))
         x0 = perturb_seeds(kin, geom, rp, qq, config, gen)
-        parts.append(optimise(kin, geom, target, x0, config, gen, n_steps=config.seed_steps,
+        parts.append(optimise(kin, geom, target, x0, config, gen,
+                              contacts=nearest_contacts(kin, geom, target, x0, config),
+                              n_steps=config.seed_steps,
                               temp_start=config.seed_temp_start,
                               step_scale=config.seed_step_scale))
         if progress is not None:
