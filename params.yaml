@@ -45,7 +45,7 @@ prior:
 
 augment:
   out: artifacts/augment/grasps.parquet    # synthesised grasps (input of `filter`)
-  per_object: 8                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects)
+  per_object: 4                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 352)
   copies: 4                    # --from: perturbed copies per stable seed grasp
   device: auto                 # auto (CUDA when present) | cpu | cuda
   workers: 0                   # processes (one pair each at a time); 0 = every core; CUDA: 1
