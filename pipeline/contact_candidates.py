@@ -8,19 +8,23 @@ From the hands store (``link_points (L, K, 6)`` xyz + unit normal in each link's
   holding moving joints (walking down from the root frame, a wrist chain skipped); a
   geometry-less branching link gives its nearest token ancestor, else the first token link.
 - **Half-closed pose** ``q_half = q_open + ½ (q_closed − q_open)`` (mimic-consistent: the mimic
-  map is affine). **Moving links**: token links whose points move, in the palm frame, when the
-  hand closes. **Fingertips**: moving links with no token child.
+  map is affine). **Actuating joint** of a link: the nearest joint above it with a closing
+  direction (``closing_sign ≠ 0``); **moving links** have one whose motion moves them in the
+  palm frame. **Fingertips**: moving links with no token child. **Fingers**: the palm's token
+  children, each with the links below it.
 - **Palm normal** (root frame): unit vector from the palm's surface centroid to the mean of the
-  fingertip centroids at ``q_half``. **Reach**: the largest palm-centroid → fingertip-point
-  distance at ``q_open`` (m).
-- **Contact candidates**: on a moving link, the points whose outward normal faces the way the
-  point moves when the hand closes (``n · v̂ ≥ contact_cos`` with ``v = ∂p/∂α`` at ``q_half``, palm
-  frame), farthest-point sampled to a count that grows with the link's depth below the palm
+  fingertip centroids at ``q_half``.
+- **Contact candidates**: on a moving link, the points whose outward normal faces the way they
+  move when the link's actuating joint closes (``n · v̂ ≥ contact_cos``, ``v`` the
+  finite-difference velocity at ``q_half``, palm frame: the side that presses on an object),
+  farthest-point sampled to a count that grows with the link's depth below the palm
   (``contacts_min`` proximal … ``contacts_max`` at the deepest link); the palm keeps
   ``contacts_palm`` points whose normal faces along the palm normal. Links that neither move
   nor are the palm get none.
 - **Penetration points**: farthest-point samples of every link's points, the count scaled with
-  the link's area (``(radius / median radius)²``) between ``pen_min`` and ``pen_max``.
+  the link's area (``(radius / median radius)²``) between ``pen_min`` and ``pen_max``, grouped
+  into rows of ``row_width`` near neighbours with a bounding sphere each (so the energy can
+  skip rows that are away from the object).
 - **Self-collision spheres**: per link up to ``spheres_per_link`` spheres of one radius inside
   the link's oriented bounding box (:func:`link_spheres`). Pairs are tested between
   different links that are not parent–child in the token tree, whose spheres do not already
@@ -34,7 +38,7 @@ All points are in link frames, metres; tensors live on the device given to
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -74,20 +78,8 @@ class HandGeometry:
     n_fingers: int                  # fingers holding candidates (contact_finger 0 … n − 1)
     palm_centroid: torch.Tensor     # (3,) root frame at q_half
     palm_normal: torch.Tensor       # (3,) root frame unit vector at q_half
-    reach: float                    # m, palm centroid → farthest fingertip point at q_open
     q_open: torch.Tensor            # (J,)
     q_closed: torch.Tensor          # (J,)
-
-    def to(self, device: str | torch.device, dtype: torch.dtype = torch.float32
-           ) -> "HandGeometry":
-        """A copy on ``device``; floating tensors cast to ``dtype``."""
-        out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, torch.Tensor):
-                v = v.to(device=device, dtype=dtype if v.is_floating_point() else v.dtype)
-            out[f.name] = v
-        return HandGeometry(**out)
 
 
 def fps(points: np.ndarray, k: int) -> np.ndarray:
@@ -226,7 +218,8 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     Args:
         kin: the hand's kinematics (any device; evaluated in float64 on the CPU here).
         arrays: the hand's stored arrays (``StoredHand.arrays``): ``link_points (L, K, 6)`` link
-            frame, ``link_radius (L,)`` m, ``token_parent (L,)``, ``q_open``/``q_closed (J,)``.
+            frame, ``link_radius (L,)`` m, ``token_parent (L,)``, ``closing_sign (J,)``,
+            ``q_open``/``q_closed (J,)``.
         contacts_min/contacts_max: candidates on the shallowest/deepest moving link.
         contacts_palm: candidates kept on the palm. contact_cos: minimum cosine between a
             candidate's normal and its closing motion (palm: the palm normal).
@@ -256,31 +249,11 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     robot = parse_urdf_text(spec.urdf)
     palm = palm_index(kin, robot)
     act = actuating_joints(kin, sign, robot)                         # (L,)
-
     q_half = q_open + 0.5 * (q_closed - q_open)
-    used = np.unique(act[act >= 0])
-    eps = 1e-3
-    q = q_half.repeat(2 * len(used) + 2, 1)
-    q[-1] = q_open
-    for i, j in enumerate(used):                                     # each joint alone, closing
-        q[2 * i, j] += eps * sign[j]
-        q[2 * i + 1, j] -= eps * sign[j]
-    with torch.no_grad():
-        T = k64.link_poses(q, mimic=False)                           # (2U + 2, L, 4, 4) root
-    P = torch.as_tensor(pts)
-    N = torch.as_tensor(nrm)
-    Tp_inv = torch.linalg.inv(T[:, palm])                             # palm frame per pose
-    in_palm = (Tp_inv[:, None] @ T).numpy()                          # (2U + 2, L, 4, 4)
-    v = np.zeros_like(pts)                                           # (L, K, 3) palm frame
-    for l in np.flatnonzero(act >= 0):
-        i = int(np.searchsorted(used, act[l]))
-        a, b = in_palm[2 * i, l], in_palm[2 * i + 1, l]
-        v[l] = ((pts[l] @ a[:3, :3].T + a[:3, 3]) - (pts[l] @ b[:3, :3].T + b[:3, 3])) / (2 * eps)
-    n_half = nrm @ np.transpose(in_palm[-2, :, :3, :3], (0, 2, 1))   # (L, K, 3) palm frame
+    v, n_palm, R_palm = _closing_motion(k64, pts, nrm, q_half, sign, act, palm)
     speed = np.linalg.norm(v, axis=-1)                               # (L, K)
     moving = speed.max(axis=1) > _MOVE_EPS
     moving[palm] = False
-    T = T[[-2, -1]]                                                  # q_half, q_open
     has_child = np.zeros(L, dtype=bool)
     has_child[parent[parent >= 0]] = True
     tips = tuple(int(i) for i in np.flatnonzero(moving & ~has_child))
@@ -288,19 +261,15 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
         raise InputError(f"hand {spec.name!r}: no link moves when the hand closes (closing_sign "
                          "is 0 for every joint), so it has no fingers to grasp with",
                          fix="give the hand joints that close, or rebuild the hands store")
-
-    root_half = _world(T[0], P).numpy()                              # (L, K, 3) root frame
-    root_open = _world(T[1], P).numpy()
-    palm_c = root_half[palm].mean(0)
-    tip_c = np.stack([root_half[i].mean(0) for i in tips]).mean(0)
-    pn = tip_c - palm_c
+    with torch.no_grad():
+        T = k64.link_poses(torch.stack([q_half, q_open]))            # (2, L, 4, 4) root frame
+    half = _world(T[0], torch.as_tensor(pts)).numpy()                # (L, K, 3) root frame
+    palm_c = half[palm].mean(0)
+    pn = np.stack([half[i].mean(0) for i in tips]).mean(0) - palm_c
     if np.linalg.norm(pn) < 1e-9:
         raise InputError(f"hand {spec.name!r}: the fingertips' centroid coincides with the palm's",
                          fix="check the hand's geometry (hands check)")
     pn /= np.linalg.norm(pn)
-    palm_open_c = root_open[palm].mean(0)
-    reach = float(max(np.linalg.norm(root_open[i] - palm_open_c, axis=1).max() for i in tips))
-    pn_palm = Tp_inv[-2, :3, :3].numpy() @ pn                        # palm normal, palm frame
 
     depth = _link_depths(parent, moving)
     dmax = max(int(depth.max()), 1)
@@ -308,12 +277,12 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     med_r = float(np.median(arrays["link_radius"]))
     for l in range(L):
         if l == palm:
-            score = n_half[l] @ pn_palm
+            score = n_palm[l] @ (R_palm.T @ pn)                     # facing the palm normal
             count = contacts_palm
         elif moving[l]:
-            score = (n_half[l] * v[l]).sum(-1) / np.maximum(speed[l], 1e-12)
+            score = (n_palm[l] * v[l]).sum(-1) / np.maximum(speed[l], 1e-12)
             frac = (depth[l] - 1) / max(dmax - 1, 1)
-            count = int(round(contacts_min + frac * (contacts_max - contacts_min)))
+            count = round(contacts_min + frac * (contacts_max - contacts_min))
         else:
             count = 0
         if count > 0:
@@ -327,7 +296,7 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
         n_pen = int(np.clip(round(pen_min * (r_l / max(med_r, 1e-9)) ** 2), pen_min, pen_max))
         sel = fps(pts[l], n_pen)
         for g in spatial_groups(pts[l, sel], row_width):
-            p_link.append(np.full(len(g), l))
+            p_link.append(l)
             p_idx.append(sel[g])
         c, r = link_spheres(pts[l], spheres_per_link)
         s_link.append(np.full(len(c), l))
@@ -338,42 +307,11 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
     roots = sorted({int(root_of[l]) for l in c_link_a if root_of[l] >= 0})
     c_finger = np.array([roots.index(root_of[l]) if root_of[l] >= 0 else -1 for l in c_link_a],
                         dtype=np.int64)
-    p_link_a, p_idx_a = np.concatenate(p_link), np.concatenate(p_idx)
-    rows = np.zeros((len(p_idx), row_width, 3))
-    valid = np.zeros((len(p_idx), row_width))
-    for r, (l, idx) in enumerate(zip(p_link, p_idx)):
-        rows[r, :len(idx)] = pts[l[0], idx]
-        valid[r, :len(idx)] = 1.0
-    row_link = np.array([l[0] for l in p_link], dtype=np.int64)
-    row_centre = np.stack([0.5 * (pts[l[0], i].min(0) + pts[l[0], i].max(0))
-                           for l, i in zip(p_link, p_idx)])
-    row_bound = np.array([np.linalg.norm(pts[l[0], i] - c, axis=1).max()
-                          for l, i, c in zip(p_link, p_idx, row_centre)])
+    rows = _point_rows(pts, p_link, p_idx, row_width)
     s_link_a, s_c_a, s_r_a = np.concatenate(s_link), np.concatenate(s_c), np.concatenate(s_r)
-
-    # sphere pairs: different, non-adjacent links, not overlapping at the open pose
-    Ts = T[1][torch.as_tensor(s_link_a)]                             # (S, 4, 4)
-    c_open = (torch.einsum("sij,sj->si", Ts[:, :3, :3], torch.as_tensor(s_c_a))
-              + Ts[:, :3, 3]).numpy()
-    li, lj = s_link_a[:, None], s_link_a[None, :]
-    adjacent = (parent[li] == lj) | (parent[lj] == li)
-    gap = np.linalg.norm(c_open[:, None] - c_open[None], axis=-1) - (s_r_a[:, None] + s_r_a[None])
-    overlap = np.zeros((L, L), dtype=bool)
-    a, b = np.nonzero(gap < 0)
-    overlap[s_link_a[a], s_link_a[b]] = True
-    ok = (li < lj) & ~adjacent & ~overlap[li, lj]
-    # … and able to meet: overlapping (within pair_margin) in some uniformly random pose
-    gen = torch.Generator().manual_seed(0)
-    lo, hi = k64.lower, k64.upper
-    qr = lo + (hi - lo) * torch.rand(pair_samples, len(lo), generator=gen, dtype=torch.float64)
-    with torch.no_grad():
-        Tr = k64.link_poses(k64.apply_mimic(qr))[:, torch.as_tensor(s_link_a)]   # (N, S, 4, 4)
-    cr = (Tr[..., :3, :3] @ torch.as_tensor(s_c_a)[None, :, :, None])[..., 0] + Tr[..., :3, 3]
-    meet = np.zeros_like(ok)
-    for i in range(0, pair_samples, 64):
-        g = torch.cdist(cr[i:i + 64], cr[i:i + 64]).numpy() - (s_r_a[:, None] + s_r_a[None])
-        meet |= (g < pair_margin).any(axis=0)
-    pairs = np.argwhere(ok & meet)
+    pairs = _sphere_pairs(k64, T[1], s_link_a, s_c_a, s_r_a, parent, pair_samples, pair_margin)
+    p_link_a = np.concatenate([np.full(len(i), l) for l, i in zip(p_link, p_idx)])
+    p_idx_a = np.concatenate(p_idx)
 
     def t(x: np.ndarray, long: bool = False) -> torch.Tensor:
         return torch.as_tensor(x, dtype=torch.long if long else dtype, device=device)
@@ -382,9 +320,80 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
         contact_link=t(c_link_a, True), contact_points=t(pts[c_link_a, c_idx_a]),
         contact_normals=t(nrm[c_link_a, c_idx_a]), contact_finger=t(c_finger, True),
         pen_link=t(p_link_a, True), pen_points=t(pts[p_link_a, p_idx_a]),
-        pen_rows=t(rows), pen_row_valid=t(valid), pen_row_link=t(row_link, True),
-        pen_row_centre=t(row_centre), pen_row_bound=t(row_bound),
+        pen_rows=t(rows[0]), pen_row_valid=t(rows[1]), pen_row_link=t(rows[2], True),
+        pen_row_centre=t(rows[3]), pen_row_bound=t(rows[4]),
         sphere_link=t(s_link_a, True), sphere_centres=t(s_c_a), sphere_radii=t(s_r_a),
         sphere_pairs=t(pairs, True), palm=palm, fingertips=tips, n_fingers=len(roots),
-        palm_centroid=t(palm_c), palm_normal=t(pn), reach=reach,
+        palm_centroid=t(palm_c), palm_normal=t(pn),
         q_open=t(q_open.numpy()), q_closed=t(q_closed.numpy()))
+
+
+def _closing_motion(k64: HandKinematics, pts: np.ndarray, nrm: np.ndarray,
+                    q_half: torch.Tensor, sign: np.ndarray, act: np.ndarray, palm: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At q_half (J,), in the palm frame: the velocity (L, K, 3) of every surface point when its
+    link's actuating joint ``act`` (L,) closes alone (central differences, mimic ignored; 0 for
+    links without one), the normals (L, K, 3), and the palm's rotation (3, 3) in the root
+    frame."""
+    used = np.unique(act[act >= 0])
+    eps = 1e-3
+    q = q_half.repeat(2 * len(used) + 1, 1)                          # last row: q_half itself
+    for i, j in enumerate(used):
+        q[2 * i, j] += eps * sign[j]
+        q[2 * i + 1, j] -= eps * sign[j]
+    with torch.no_grad():
+        T = k64.link_poses(q, mimic=False)                           # (2U + 1, L, 4, 4) root
+    in_palm = (torch.linalg.inv(T[:, palm])[:, None] @ T).numpy()
+    v = np.zeros_like(pts)
+    for l in np.flatnonzero(act >= 0):
+        i = int(np.searchsorted(used, act[l]))
+        a, b = in_palm[2 * i, l], in_palm[2 * i + 1, l]
+        v[l] = ((pts[l] @ a[:3, :3].T + a[:3, 3]) - (pts[l] @ b[:3, :3].T + b[:3, 3])) / (2 * eps)
+    n_palm = nrm @ np.transpose(in_palm[-1, :, :3, :3], (0, 2, 1))
+    return v, n_palm, T[-1, palm, :3, :3].numpy()
+
+
+def _point_rows(pts: np.ndarray, link: list[int], idx: list[np.ndarray], width: int
+                ) -> tuple[np.ndarray, ...]:
+    """Rows of points (one group of ≤ width points of link[r] per row r): padded points
+    (R, W, 3), valid (R, W), row link (R,), bounding-sphere centre (R, 3) and radius (R,)."""
+    rows = np.zeros((len(idx), width, 3))
+    valid = np.zeros((len(idx), width))
+    centre = np.zeros((len(idx), 3))
+    bound = np.zeros(len(idx))
+    for r, (l, i) in enumerate(zip(link, idx)):
+        p = pts[l, i]
+        rows[r, :len(i)], valid[r, :len(i)] = p, 1.0
+        centre[r] = 0.5 * (p.min(0) + p.max(0))
+        bound[r] = np.linalg.norm(p - centre[r], axis=1).max()
+    return rows, valid, np.asarray(link, dtype=np.int64), centre, bound
+
+
+def _sphere_pairs(k64: HandKinematics, T_open: torch.Tensor, link: np.ndarray,
+                  centre: np.ndarray, radius: np.ndarray, parent: np.ndarray, samples: int,
+                  margin: float) -> np.ndarray:
+    """(M, 2) sphere pairs to test: different links, not parent–child, not overlapping at the
+    open pose (T_open (L, 4, 4)), within ``margin`` m of each other in one of ``samples``
+    uniformly random poses (seeded)."""
+    L = len(parent)
+    c = torch.as_tensor(centre)
+    Ts = T_open[torch.as_tensor(link)]                               # (S, 4, 4)
+    c_open = (torch.einsum("sij,sj->si", Ts[:, :3, :3], c) + Ts[:, :3, 3]).numpy()
+    li, lj = link[:, None], link[None, :]
+    rr = radius[:, None] + radius[None]
+    adjacent = (parent[li] == lj) | (parent[lj] == li)
+    gap = np.linalg.norm(c_open[:, None] - c_open[None], axis=-1) - rr
+    overlap = np.zeros((L, L), dtype=bool)
+    a, b = np.nonzero(gap < 0)
+    overlap[link[a], link[b]] = True
+    ok = (li < lj) & ~adjacent & ~overlap[li, lj]
+    gen = torch.Generator().manual_seed(0)
+    lo, hi = k64.lower, k64.upper
+    q = lo + (hi - lo) * torch.rand(samples, len(lo), generator=gen, dtype=torch.float64)
+    with torch.no_grad():
+        Tr = k64.link_poses(k64.apply_mimic(q))[:, torch.as_tensor(link)]   # (N, S, 4, 4)
+    cr = (Tr[..., :3, :3] @ c[None, :, :, None])[..., 0] + Tr[..., :3, 3]
+    meet = np.zeros_like(ok)
+    for i in range(0, samples, 64):
+        meet |= (torch.cdist(cr[i:i + 64], cr[i:i + 64]).numpy() - rr < margin).any(axis=0)
+    return np.argwhere(ok & meet)

@@ -3,8 +3,20 @@
 Shapes: B grasps, K chosen contacts, P penetration points, S hand spheres, O object points,
 J joints. Everything is in the **object frame**, metres; the object's signed distance is
 positive outside, negative inside (:class:`pipeline.object_sdf.SDFGrid`). Each term returns
-``(B,)``; :func:`total_energy` weights them (the reference's weights: ``E_fc + 100 E_dis +
-100 E_pen + 10 E_spen + E_joints``).
+``(B,)`` and :func:`total_energy` weights them (the reference's weights: ``E_fc + 100 E_dis +
+100 E_pen + 10 E_spen + E_joints``):
+
+- ``fc``: force closure ``‖G vec(n)‖²`` over the contacts (DFC), torques about the centroid;
+- ``li``: DFC's linear-independence term on ``G Gᵀ``;
+- ``align``: the hand's outward normal opposite the object's at each contact (DFC's E_align);
+- ``dis``: ``Σ |sdf|`` at the contacts;
+- ``pen``: ``Σ relu(−sdf)`` over the hand's penetration points (hand into object);
+- ``opn``: object surface samples inside the hand's spheres (object into hand);
+- ``spen``: overlap of spheres on non-adjacent links (self-penetration);
+- ``joints``: joint-limit hinge.
+
+:func:`grasp_terms` computes them all from FK link poses; the optimiser's cheap paths
+(row-culled penetration, coarse look-ups for contact proposals) give the same values.
 """
 
 from __future__ import annotations

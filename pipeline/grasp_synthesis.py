@@ -1,11 +1,13 @@
 """Grasp synthesis for any hand: initialise around an object, optimise the DexGraspNet/DFC
 energy (:mod:`pipeline.grasp_energy`) in batches, or perturb existing grasps and re-optimise
-("from seeds", MultiDex-style growth).
+("from seeds", MultiDex-style growth). Every number is a field of :class:`SynthesisConfig`.
 
 State per grasp: root translation ``t`` (3, m, object frame), root rotation as rot6d (6, column
 convention, :mod:`pipeline.rotations`) and the D independent joints (mimic joints follow via
 ``kin.expand``), plus K contact indices into the hand's automatic candidates
-(:mod:`pipeline.contact_candidates`).
+(:mod:`pipeline.contact_candidates`): one per finger (``contact_mode = finger``: every finger
+is pulled onto the object, which the squeeze of the stability test needs) or ``n_contacts``
+anywhere (``any``, DexGraspNet's choice).
 
 **Initialisation** (DexGraspNet ``initialize_convex_hull`` without per-hand constants): a point
 ``p`` area-uniform on the object's convex hull with outward normal ``n``; the hand's palm
@@ -14,21 +16,25 @@ a random azimuth and rolled uniformly about it; the palm centroid is put on the 
 through ``p`` at the fingertips' depth in front of the palm plus ``U(init_distance_low,
 init_distance_high)`` m, so the fingertips start just off the hull. Joints: ``q_open + α
 (q_closed − q_open)``, ``α ~ U(init_alpha_low, init_alpha_high)`` per grasp, plus Gaussian noise
-``init_joint_sigma · range``, clipped to the limits. Contacts: K uniform candidates.
+``init_joint_sigma · range``, clipped to the limits. Contacts: uniform within each slot.
 
-**Optimiser** (DexGraspNet's annealing, shortened): each step computes FK once, then
+**Optimiser** (DexGraspNet's annealing, shortened to a few hundred steps): each step computes FK
+once and the energy with its gradient, then
 
-1. *contact move*: each contact index is resampled with probability ``resample_prob`` from the
-   candidates, weighted ``exp(−|sdf| / contact_tau)`` (the ones near the surface), and the new
-   set is kept by a Metropolis test on its contact energy (``fc``, ``dis``, ``li`` at the
-   current pose; no extra FK) at temperature ``T``;
-2. *gradient step* on the total energy, RMS-normalised per dimension (``ema ← μ·mean_batch(g²) +
-   (1 − μ)·ema``, ``x ← x − s·g / (√ema + 1e-6)``); joints are clipped to their limits.
+1. *contact move* (no extra FK): each contact index is redrawn with probability
+   ``resample_prob`` among its slot's candidates, weighted ``exp(−|sdf| / contact_tau)`` (the
+   ones near the surface), and the new set is kept by a Metropolis test on the contact part of
+   the energy (fc, dis, align, li) at temperature ``T``;
+2. *gradient step*: Adam per grasp and coordinate (``optimizer = adam``, the default: each grasp
+   moves at its own pace) or DexGraspNet's RMS step normalised by the batch (``rms``); start
+   steps ``step_translation`` m, ``step_rotation``, ``step_joints`` × each joint's range;
+   joints are clipped to their limits, the rotation re-orthonormalised.
 
-``T`` and ``s`` decay geometrically from ``temp_start`` to ``temp_end`` and from the start steps
-to ``step_end`` × them over the run. The state with the lowest total energy seen is returned.
-Randomness comes from one ``torch.Generator`` seeded per call (CPU), so a seed gives the same
-grasps on any device up to float rounding.
+``T`` and the steps decay geometrically from ``temp_start`` to ``temp_end`` and from the start
+steps to ``step_end`` × them over the run. Each grasp's lowest-energy state is returned, with
+every term at the start and at the result. Randomness comes from one ``torch.Generator`` seeded
+per call and drawn on the CPU, so a seed gives the same grasps on any device up to float
+rounding. Batches of a few hundred run fastest with torch on one thread per process.
 """
 
 from __future__ import annotations
@@ -48,7 +54,7 @@ from pipeline.grasp_energy import (TERMS, alignment, coarse_sdf, contact_points,
                                    sdf_normals, total_energy)
 from pipeline.kinematics import HandKinematics
 from pipeline.object_sdf import SDFGrid
-from pipeline.rotations import matrix_to_rot6d, rot6d_to_matrix
+from pipeline.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
 
 Progress = Callable[[int], None]
 
@@ -66,7 +72,7 @@ class SynthesisConfig:
     w_li: float = 0.0              # DFC linear-independence term (off in DexGraspNet)
     w_align: float = 1.0           # hand normal opposite the object normal at the contacts
     w_dis: float = 100.0
-    w_pen: float = 1000.0          # DexGraspNet: 100; 1000 halves the grasps ≥ 2 mm deep
+    w_pen: float = 1000.0          # DexGraspNet 100 (Allegro: 18 % of grasps ≥ 2 mm deep; 6 %)
     w_opn: float = 0.0             # object surface points inside the hand's spheres
     w_spen: float = 10.0
     w_joints: float = 1.0
@@ -80,7 +86,7 @@ class SynthesisConfig:
     ema_mu: float = 0.98              # weight of the current batch's squared gradient (rms)
     optimizer: str = "adam"           # adam (per grasp) | rms (DexGraspNet, batch-normalised)
     adam_beta1: float = 0.9
-    adam_beta2: float = 0.9            # short memory: a penetration spike must not stall steps
+    adam_beta2: float = 0.9           # short memory: a penetration spike must not stall steps
     temp_start: float = 18.0          # Metropolis temperature (DexGraspNet's T₀)
     temp_end: float = 1e-3
     resample_prob: float = 0.5        # per contact and step (DexGraspNet: 0.5)
@@ -110,9 +116,10 @@ class SynthesisConfig:
     seed_step_scale: float = 0.5           # start steps relative to from-scratch
 
     def weights(self) -> dict[str, float]:
+        """Term name → weight (the keys of :data:`pipeline.grasp_energy.TERMS`)."""
         return {"fc": self.w_fc, "li": self.w_li, "align": self.w_align, "dis": self.w_dis,
-                "pen": self.w_pen,
-                "opn": self.w_opn, "spen": self.w_spen, "joints": self.w_joints}
+                "pen": self.w_pen, "opn": self.w_opn, "spen": self.w_spen,
+                "joints": self.w_joints}
 
     def check(self) -> None:
         """Raise :class:`InputError` for values that cannot work."""
@@ -242,16 +249,6 @@ def _rotation_to(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.where((c < -1.0 + 1e-6)[..., None, None], flip, R)
 
 
-def _axis_rotation(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rodrigues: axis (..., 3) unit, angle (...) rad → (..., 3, 3)."""
-    z = torch.zeros_like(angle)
-    K = torch.stack([z, -axis[..., 2], axis[..., 1], axis[..., 2], z, -axis[..., 0],
-                     -axis[..., 1], axis[..., 0], z], dim=-1).reshape(*angle.shape, 3, 3)
-    eye = torch.eye(3, dtype=axis.dtype, device=axis.device).expand(K.shape)
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    return eye + s * K + (1 - c) * (K @ K)
-
-
 def _uniform(gen: torch.Generator, shape: tuple[int, ...], lo: float, hi: float,
              device: torch.device) -> torch.Tensor:
     return (lo + (hi - lo) * torch.rand(shape, generator=gen, dtype=torch.float32)).to(device)
@@ -288,7 +285,8 @@ def initial_state(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget,
     azim = _uniform(gen, (n,), 0.0, 2 * math.pi, dev)
     tilt = _uniform(gen, (n,), -cfg.init_tilt, cfg.init_tilt, dev)
     tilt_axis = torch.stack([torch.cos(azim), torch.sin(azim), torch.zeros_like(azim)], -1)
-    R_local = _axis_rotation(tilt_axis, tilt) @ _axis_rotation(zhat.expand(n, 3), roll)
+    R_local = axis_angle_to_matrix(tilt_axis * tilt[:, None]) @ \
+        axis_angle_to_matrix(zhat * roll[:, None])
     R = _rotation_to(zhat.expand(n, 3), -nrm) @ R_local @ R_align
     axis = (R @ geom.palm_normal)                                    # (n, 3) into the object
     # palm centroid on the axis, the fingertips' depth in front of it plus a gap off the hull
@@ -409,7 +407,6 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
     dev = kin.device
     B = x0.shape[0]
     allowed = contact_slots(geom, cfg)                               # (K, C)
-    K, C = allowed.shape
     steps = cfg.n_steps if n_steps is None else n_steps
     t0 = cfg.temp_start if temp_start is None else temp_start
     need = _need(cfg) | {"fc", "dis"}
@@ -420,7 +417,7 @@ def optimise(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget, x0: 
                        cfg.step_joints * rng]) * step_scale
     lo, hi = kin.lower[kin.dof_index], kin.upper[kin.dof_index]
     c = contacts if contacts is not None else \
-        _sample_slots(torch.zeros(B, C, device=dev), allowed, gen)
+        _sample_slots(torch.zeros(B, allowed.shape[1], device=dev), allowed, gen)
     x = x0.detach().clone()
     with torch.no_grad():
         init_terms = _report(kin, geom, target, x, c, cfg)
@@ -564,7 +561,7 @@ def perturb_seeds(kin: HandKinematics, geom: HandGeometry, root_pose: torch.Tens
     B = root_pose.shape[0]
     axis = _normal(gen, (B, 3), dev)
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    dR = _axis_rotation(axis, _normal(gen, (B,), dev) * cfg.seed_rotation_sigma)
+    dR = axis_angle_to_matrix(axis * (_normal(gen, (B,), dev) * cfg.seed_rotation_sigma)[:, None])
     R, t = root_pose[:, :3, :3], root_pose[:, :3, 3]
     c = (R @ geom.palm_centroid) + t
     R2 = dR @ R

@@ -271,10 +271,10 @@ def test_augment_from_seeds(stores):
     moved = np.linalg.norm(r.root_pose[:, :3, 3] - seeds.root_pose[r.seed_index, :3, 3], axis=1)
     assert np.all(moved > 1e-4)
     assert not np.allclose(r.q[0], r.q[1])
-    # re-optimised: the perturbation's penetration and contact distance fall again
+    # re-optimised: the energy the perturbation raised (mostly penetration) falls again
     assert np.median(r.energy["total"]) < 0.5 * np.median(r.init_energy["total"])
-    assert np.median(r.energy["dis"]) < np.median(r.init_energy["dis"])
-    assert np.median(r.energy["pen"]) < 1e-3
+    assert np.median(r.init_energy["pen"]) > 1e-3 > np.median(r.energy["pen"])
+    assert np.median(r.energy["dis"]) < 0.05
     again = augment_from_seeds(kin, sh, obj, seeds.root_pose, seeds.q, 3, FAST, seed=5)
     np.testing.assert_array_equal(r.q, again.q)
 
