@@ -126,6 +126,7 @@ ENERGY_COLUMNS: tuple[tuple[pa.Field, str], ...] = tuple(
         ("total", "weighted sum of the terms below (synthesis params)"),
         ("fc", "force-closure residual |G n|^2 over the contacts"),
         ("li", "DFC linear-independence penalty of the contact wrench basis"),
+        ("align", "1 - mean alignment of hand and object normals at the contacts (DFC)"),
         ("dis", "m, sum of |sdf| at the contact points"),
         ("pen", "m, hand-into-object penetration (sum of relu(-sdf))"),
         ("opn", "m, object surface samples inside the hand's spheres"),
