@@ -20,9 +20,8 @@ import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, fields
-from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import numpy as np
 import pyarrow as pa
@@ -39,16 +38,16 @@ from pipeline.kinematics import HandKinematics
 from pipeline.objects_store import open_objects_store, read_object
 from pipeline.params import option_or_param, param
 from schemas.grasps import ENERGY_COLUMN_NAMES, read_grasps, write_grasps
-from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty, user_path
+from stages.common import (
+    context,
+    echo,
+    package_version,
+    pick_device,
+    reports_errors,
+    stderr_is_tty,
+    user_path,
+)
 from stages.filter import default_workers, pose_matrices, q_matrix
-
-
-def _version() -> str:
-    try:
-        v = importlib_metadata.version("somo-data")
-    except importlib_metadata.PackageNotFoundError:
-        v = "unknown"
-    return f"somo-data {v} augment/1"
 
 
 def load_config(params: dict[str, Any], root: Path) -> SynthesisConfig:
@@ -137,25 +136,25 @@ def _seed_groups(path: Path, hands_store: Path) -> tuple[pa.Table, dict]:
 
 
 @reports_errors
-def augment(hand: Annotated[Optional[list[str]], typer.Option(
+def augment(hand: Annotated[list[str] | None, typer.Option(
                 help="only these hands (repeatable) [default: every hand in the store]")] = None,
-            object_id: Annotated[Optional[list[str]], typer.Option(
+            object_id: Annotated[list[str] | None, typer.Option(
                 "--object", help="only these objects (repeatable)")] = None,
-            per_object: Annotated[Optional[int], typer.Option(
+            per_object: Annotated[int | None, typer.Option(
                 help="grasps per (hand, object) from scratch [params: augment.per_object]")]
             = None,
-            from_file: Annotated[Optional[Path], typer.Option(
+            from_file: Annotated[Path | None, typer.Option(
                 "--from", help="seed grasps (a filter output: its stable rows)")] = None,
-            copies: Annotated[Optional[int], typer.Option(
+            copies: Annotated[int | None, typer.Option(
                 help="perturbed copies per seed grasp with --from [params: augment.copies]")]
             = None,
-            out: Annotated[Optional[Path], typer.Option(
+            out: Annotated[Path | None, typer.Option(
                 help="output grasps Parquet [params: augment.out]")] = None,
-            seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
-            workers: Annotated[Optional[int], typer.Option(
+            seed: Annotated[int | None, typer.Option(help="[params: seed]")] = None,
+            workers: Annotated[int | None, typer.Option(
                 help="processes, one (hand, object) pair each at a time "
                      "[params: augment.workers; 0 = every core; CUDA: 1]")] = None,
-            device: Annotated[Optional[str], typer.Option(
+            device: Annotated[str | None, typer.Option(
                 help="auto | cpu | cuda [params: augment.device]")] = None,
             ) -> None:
     """The ``augment`` stage: synthesise grasps (or grow a seed set) by energy optimisation."""
@@ -224,7 +223,7 @@ def augment(hand: Annotated[Optional[list[str]], typer.Option(
                dynamic_ncols=True)
     tables, metas = [], {}
     per_hand: dict[str, list[float]] = {}
-    version = _version()
+    version = package_version("augment/1")
     tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_per, cfg,
                       pair_seed(seed_, h, o), str(dev), seeds_arr) for h, o, seeds_arr in jobs]
     n_workers = 1 if dev.type == "cuda" else min(n_workers, len(tasks))

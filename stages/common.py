@@ -59,6 +59,17 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def package_version(what: str) -> str:
+    """``somo-data <installed version> <what>``: who wrote a row (provenance columns)."""
+    from importlib import metadata
+
+    try:
+        v = metadata.version("somo-data")
+    except metadata.PackageNotFoundError:
+        v = "unknown"
+    return f"somo-data {v} {what}"
+
+
 def echo(msg: str) -> None:
     typer.echo(msg)
 

@@ -18,7 +18,7 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import numpy as np
 import pyarrow as pa
@@ -31,19 +31,32 @@ from tqdm import tqdm
 from pipeline.atomic import atomic_path
 from pipeline.errors import InputError, ParamsError, SchemaError
 from pipeline.filter_runner import PairAssets, RowResult, Unit, run_units
-from pipeline.grasp_closing import (closing_geometry, closing_signs, closing_targets,
-                                    penetration_depth)
+from pipeline.grasp_closing import (
+    closing_geometry,
+    closing_signs,
+    closing_targets,
+    penetration_depth,
+)
 from pipeline.hand_folder import content_hash
 from pipeline.hand_model import load_hand
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.kinematics import HandKinematics
 from pipeline.objects_store import StoredObject, open_objects_store, read_object
-from pipeline.params import option_or_param, param, resolve_path
-from pipeline.physics_assets import object_body_parts, physics_hand_urdf, write_parts_obj
+from pipeline.params import option_or_param, param
+from pipeline.physics_assets import (
+    object_body_parts,
+    physics_hand_urdf,
+    write_parts_obj,
+)
 from pipeline.rotations import matrix_to_quaternion, quaternion_to_matrix
 from pipeline.stability import PUSH_ORDER, Protocol, simulator_name
-from schemas.grasps import (FILTER_COLUMN_NAMES, FILTER_COLUMNS, N_PUSHES, list_column,
-                            read_grasps, write_grasps)
+from schemas.grasps import (
+    FILTER_COLUMN_NAMES,
+    N_PUSHES,
+    list_column,
+    read_grasps,
+    write_grasps,
+)
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 PART_SCHEMA = pa.schema([
@@ -261,20 +274,20 @@ def default_workers() -> int:
 
 
 @reports_errors
-def filter_grasps(grasps: Annotated[Optional[Path], typer.Option(
+def filter_grasps(grasps: Annotated[Path | None, typer.Option(
                       help="grasps Parquet to test [params: filter.input]")] = None,
-                  out: Annotated[Optional[Path], typer.Option(
+                  out: Annotated[Path | None, typer.Option(
                       help="output Parquet [params: filter.out; with --hand/--object/--limit "
                            "a suffixed name beside it]")] = None,
-                  hand: Annotated[Optional[str], typer.Option(help="only this hand's grasps")]
+                  hand: Annotated[str | None, typer.Option(help="only this hand's grasps")]
                   = None,
-                  object_id: Annotated[Optional[str], typer.Option(
+                  object_id: Annotated[str | None, typer.Option(
                       "--object", help="only grasps of this object (<dataset>+<name>)")] = None,
-                  limit: Annotated[Optional[int], typer.Option(
+                  limit: Annotated[int | None, typer.Option(
                       help="only the first N selected grasps")] = None,
-                  workers: Annotated[Optional[int], typer.Option(
+                  workers: Annotated[int | None, typer.Option(
                       help="worker processes [params: filter.workers; 0 = every core]")] = None,
-                  dataset_mode: Annotated[Optional[bool], typer.Option(
+                  dataset_mode: Annotated[bool | None, typer.Option(
                       "--dataset-mode/--no-dataset-mode",
                       help="also require the object within max_drift of its start "
                            "[params: filter.dataset_mode]")] = None,

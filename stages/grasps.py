@@ -19,9 +19,8 @@ import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import numpy as np
 import pyarrow as pa
@@ -30,23 +29,65 @@ import typer
 import zarr
 
 from pipeline.atomic import atomic_path
-from pipeline.cmap_formats import (IMPORTER_REVISION, LAYOUTS, VARIANTS, Layout,
-                                   choose_layout, expected_lengths, export_info, export_rotation,
-                                   join_vectors, limit_excess, mimic_residuals, not_rotation,
-                                   rot6d_report, rotation_to_matrix, matrix_to_quat,
-                                   split_vectors)
+from pipeline.cmap_formats import (
+    IMPORTER_REVISION,
+    LAYOUTS,
+    VARIANTS,
+    Layout,
+    choose_layout,
+    expected_lengths,
+    export_info,
+    export_rotation,
+    join_vectors,
+    limit_excess,
+    matrix_to_quat,
+    mimic_residuals,
+    not_rotation,
+    rot6d_report,
+    rotation_to_matrix,
+    split_vectors,
+)
 from pipeline.errors import InputError, ParamsError
 from pipeline.hands_store import StoredHand, open_hands_store, read_hand
 from pipeline.params import option_or_param, param, resolve_path
+from pipeline.torch_file import (
+    REASON_LENGTH,
+    REASON_LIMITS,
+    REASON_MALFORMED,
+    REASON_NONFINITE,
+    REASON_ROTATION,
+    REASON_UNKNOWN,
+    Rows,
+    TorchFile,
+    no_gc,
+    to_plain,
+    unpack_rows,
+)
 from pipeline.zarr_store import raw_chunk_writer
-from pipeline.torch_file import (REASON_LENGTH, REASON_LIMITS, REASON_MALFORMED, REASON_NONFINITE,
-                                 REASON_ROTATION, REASON_UNKNOWN, Rows, TorchFile, no_gc,
-                                 to_plain, unpack_rows)
 from schemas.core import validate_group
-from schemas.grasps import (CMAP_STORE, GRASPS_SCHEMA, REJECT_REASONS, REJECTS_SCHEMA, SPLITS,
-                            check_rows, grasp_digests, list_column, open_cmap_store,
-                            read_grasps, validate_grasps, write_grasps, write_rejects)
-from stages.common import context, echo, reports_errors, user_path, warn
+from schemas.grasps import (
+    CMAP_STORE,
+    GRASPS_SCHEMA,
+    REJECT_REASONS,
+    REJECTS_SCHEMA,
+    SPLITS,
+    check_rows,
+    grasp_digests,
+    list_column,
+    open_cmap_store,
+    read_grasps,
+    validate_grasps,
+    write_grasps,
+    write_rejects,
+)
+from stages.common import (
+    context,
+    echo,
+    package_version,
+    reports_errors,
+    user_path,
+    warn,
+)
 
 app = typer.Typer(no_args_is_help=True, help="Imported grasp files: validate, stats.")
 
@@ -58,11 +99,7 @@ MIMIC_TOL = 1e-6         # rad / m: a mimic residual above this counts as a viol
 
 
 def importer_version() -> str:
-    try:
-        v = importlib_metadata.version("somo-data")
-    except importlib_metadata.PackageNotFoundError:
-        v = "unknown"
-    return f"somo-data {v} cmap-import/{IMPORTER_REVISION}"
+    return package_version(f"cmap-import/{IMPORTER_REVISION}")
 
 
 @dataclass
@@ -750,22 +787,22 @@ FORMAT_HELP = "cmap | cmap-filtered | multidex"
 @reports_errors
 def import_grasps(
         source: Annotated[Path, typer.Option(help="CMap-style torch file (.pt)")],
-        split: Annotated[Optional[Path], typer.Option(
+        split: Annotated[Path | None, typer.Option(
             help='split JSON {"train": [...], "validate": [...]} by object name '
                  "[params: grasps.split; '' = none]")] = None,
-        hand_map: Annotated[Optional[list[str]], typer.Option(
+        hand_map: Annotated[list[str] | None, typer.Option(
             help="ROBOT=HAND: the store hand of a robot name in the file (repeatable) "
                  "[params: grasps.hand_map; default: the same name]")] = None,
-        format: Annotated[Optional[str], typer.Option(
+        format: Annotated[str | None, typer.Option(
             help=f"force a layout: {FORMAT_HELP} [params: grasps.format; auto = detect]")]
         = None,
-        out: Annotated[Optional[Path], typer.Option(
+        out: Annotated[Path | None, typer.Option(
             help="grasps Parquet [default: <grasps.dir>/<source stem>.parquet]")] = None,
-        rejects: Annotated[Optional[Path], typer.Option(
+        rejects: Annotated[Path | None, typer.Option(
             help="rejects Parquet [default: <out stem>.rejects.parquet]")] = None,
-        store: Annotated[Optional[Path], typer.Option(
+        store: Annotated[Path | None, typer.Option(
             help="hands store [params: hands.store]")] = None,
-        tolerance: Annotated[Optional[float], typer.Option(
+        tolerance: Annotated[float | None, typer.Option(
             help="joint-limit tolerance, rad or m; beyond it a row is rejected "
                  "[params: grasps.tolerance]")] = None,
 ) -> None:
@@ -807,9 +844,9 @@ def import_grasps(
 def export_grasps(
         grasps: Annotated[Path, typer.Option(help="grasps Parquet written by `import`")],
         out: Annotated[Path, typer.Option(help="torch file to write (.pt)")],
-        format: Annotated[Optional[str], typer.Option(
+        format: Annotated[str | None, typer.Option(
             help=f"{FORMAT_HELP} [default: the format the rows came from]")] = None,
-        hand_map: Annotated[Optional[list[str]], typer.Option(
+        hand_map: Annotated[list[str] | None, typer.Option(
             help="HAND=ROBOT: robot name to write for a hand (repeatable) "
                  "[default: the robot name of the source]")] = None,
 ) -> None:
@@ -827,7 +864,7 @@ def export_grasps(
 @app.command("validate")
 @reports_errors
 def validate(file: Annotated[Path, typer.Argument(help="grasps Parquet")],
-             store: Annotated[Optional[Path], typer.Option(
+             store: Annotated[Path | None, typer.Option(
                  help="hands store [params: hands.store]")] = None) -> None:
     """Re-derive every invariant of a grasps file against the hands store (exit 2 if broken)."""
     root, params = context()

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from cli_assertions import assert_one_error
 from typer.testing import CliRunner
 
-from cli_assertions import assert_one_error
 from pipeline.hand_generator import preset, remove_finger, write_hand
 from schemas.grasps import ENERGY_COLUMN_NAMES, validate_grasps
 from stages.cli import app

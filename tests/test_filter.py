@@ -25,17 +25,21 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from cli_assertions import assert_one_error
 from typer.testing import CliRunner
 
-from cli_assertions import assert_one_error
 from pipeline.grasp_closing import closing_geometry, closing_signs, closing_targets
 from pipeline.grasp_table import grasp_table, hand_meta
-from pipeline.hand_generator import preset, remove_finger, write_hand, change_phalanges
+from pipeline.hand_generator import change_phalanges, preset, remove_finger, write_hand
 from pipeline.hand_model import load_hand
 from pipeline.hands_store import read_hand
 from pipeline.kinematics import HandKinematics
 from pipeline.objects_store import read_object
-from pipeline.physics_assets import object_body_parts, physics_hand_urdf, write_parts_obj
+from pipeline.physics_assets import (
+    object_body_parts,
+    physics_hand_urdf,
+    write_parts_obj,
+)
 from pipeline.stability import Protocol, StabilityWorld
 from schemas.grasps import FILTER_COLUMN_NAMES, write_grasps
 from stages.cli import app
@@ -107,6 +111,27 @@ def write_jaw_grasps(project: Path, path: Path, cases: list[tuple[float, float]]
 # --------------------------------------------------------------------------- physics sanity
 
 
+def jaw_world_inputs(project: Path, cases: list[tuple[float, float]]):
+    """(physics hand, object body, cache dir, outer_q, inner_q, root poses) for jaw cases."""
+    store = project / "artifacts"
+    sh = read_hand(store / "hands.zarr", JAW)
+    so = read_object(store / "objects.zarr", BOX)
+    kin = HandKinematics(sh.kinematic_spec())
+    cache = project / ".cache" / "physics"
+    ph = physics_hand_urdf(load_hand(project / "data" / "hands" / JAW), cache)
+    body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
+                             so.arrays["hull_offsets"][...], so.attrs["density"])
+    T, q = jaw_poses(cases)
+    geom = closing_geometry(kin, sh.arrays["link_points"][..., :3], sh.arrays["joint_axis"],
+                            sh.attrs["joint_types"])
+    sign = closing_signs(geom, q, T, so.sdf(), 0.2)
+    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
+                                   0.25, 0.15)
+    return ph, body, cache, outer, inner, T
+
+
+
+
 def test_physics_sanity(in_project):
     cases = [(Q_TOUCH, 0.0),        # pads on the box faces
              (0.0, 0.0),            # jaws 2 cm from the faces
@@ -142,21 +167,9 @@ def test_physics_sanity(in_project):
 
 def test_result_does_not_depend_on_history(in_project):
     """A world reused across grasps gives each grasp the result of a fresh world."""
-    store = in_project / "artifacts"
-    sh = read_hand(store / "hands.zarr", JAW)
-    so = read_object(store / "objects.zarr", BOX)
-    kin = HandKinematics(sh.kinematic_spec())
-    cache = in_project / ".cache" / "physics"
-    ph = physics_hand_urdf(load_hand(in_project / "data" / "hands" / JAW), cache)
-    body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
-                             so.arrays["hull_offsets"][...], so.attrs["density"])
     proto = Protocol(push_time=0.3, grasp_time=0.6)
-    T, q = jaw_poses([(0.035, 0.0), (Q_TOUCH, 0.0), (0.0, 0.0)])
-    geom = closing_geometry(kin, sh.arrays["link_points"][..., :3], sh.arrays["joint_axis"],
-                            sh.attrs["joint_types"])
-    sign = closing_signs(geom, q, T, so.sdf(), 0.2)
-    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
-                                   0.25, 0.15)
+    ph, body, cache, outer, inner, T = jaw_world_inputs(
+        in_project, [(0.035, 0.0), (Q_TOUCH, 0.0), (0.0, 0.0)])
     w = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
     seq = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(3)]
     w.close()
@@ -380,24 +393,12 @@ def test_a_hand_never_seen_runs(tmp_path, monkeypatch):
 
 def test_early_exit_equals_full_simulation(in_project):
     """Stopping once the object is out of reach for good gives the full run's displacements."""
-    store = in_project / "artifacts"
-    sh = read_hand(store / "hands.zarr", JAW)
-    so = read_object(store / "objects.zarr", BOX)
-    kin = HandKinematics(sh.kinematic_spec())
-    cache = in_project / ".cache" / "physics"
-    ph = physics_hand_urdf(load_hand(in_project / "data" / "hands" / JAW), cache)
-    body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
-                             so.arrays["hull_offsets"][...], so.attrs["density"])
-    T, q = jaw_poses([(0.0, 0.0), (Q_TOUCH, 0.10), (Q_TOUCH, 0.0), (0.03, 0.0)])
-    geom = closing_geometry(kin, sh.arrays["link_points"][..., :3], sh.arrays["joint_axis"],
-                            sh.attrs["joint_types"])
-    sign = closing_signs(geom, q, T, so.sdf(), 0.2)
-    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
-                                   0.25, 0.15)
+    ph, body, cache, outer, inner, T = jaw_world_inputs(
+        in_project, [(0.0, 0.0), (Q_TOUCH, 0.10), (Q_TOUCH, 0.0), (0.03, 0.0)])
     runs = {}
     for early in (False, True):
         w = StabilityWorld(Protocol(early_exit=early), ph, body, write_parts_obj(body, cache))
-        runs[early] = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(len(q))]
+        runs[early] = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(len(T))]
         w.close()
     exited = [r.exited_at is not None for r in runs[True]]
     assert exited[:2] == [True, True] and not exited[2]       # lost ones exit, the held one not
