@@ -5,21 +5,18 @@ hands, procedural objects, a short optimiser schedule set in the project's param
 
 from __future__ import annotations
 
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from cli_assertions import assert_one_error
-from typer.testing import CliRunner
+from stage_project import REPO, build_project, run
+from stage_project import assert_ok as _ok
 
 from pipeline.hand_generator import preset, remove_finger, write_hand
 from schemas.grasps import ENERGY_COLUMN_NAMES, validate_grasps
-from stages.cli import app
 
-REPO = Path(__file__).resolve().parents[1]
 SHORT = """  synthesis:                   # test: a short schedule
     batch_size: 16
     n_steps: 40
@@ -27,41 +24,19 @@ SHORT = """  synthesis:                   # test: a short schedule
 """
 
 
-def run(*args: str):
-    return CliRunner().invoke(app, list(args))
-
-
-def _ok(result) -> None:
-    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
-
-
 @pytest.fixture(scope="module")
 def project(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("augment") / "proj"
-    (root / "data" / "hands").mkdir(parents=True)
-    (root / "data" / "objects" / "somo").mkdir(parents=True)
     text = (REPO / "params.yaml").read_text()
     start = text.index("  synthesis:")
     end = text.index("\n", start) + 1
     text = text[:start] + SHORT + text[end:]
     text = text.replace("grasp_time: 1.0 ", "grasp_time: 0.5 ").replace(
         "push_time: 1.0 ", "push_time: 0.25")
-    (root / "params.yaml").write_text(text)
-    shutil.copytree(REPO / "data" / "hands" / "gen_three_finger",
-                    root / "data" / "hands" / "gen_three_finger")
     write_hand(remove_finger(preset("four_finger"), 2, name="unseen_hand"),
                root / "data" / "hands" / "unseen_hand")
-    for o in ("box_8cm", "sphere_8cm"):
-        shutil.copytree(REPO / "data" / "objects" / "somo" / o,
-                        root / "data" / "objects" / "somo" / o)
-    old = Path.cwd()
-    os.chdir(root)
-    try:
-        _ok(run("hands", "build", "--n-points", "128"))
-        _ok(run("objects", "build", "--n-points", "8192"))
-    finally:
-        os.chdir(old)
-    return root
+    return build_project(root, params=text, hands=["gen_three_finger"],
+                         objects=["somo/box_8cm", "somo/sphere_8cm"])
 
 
 @pytest.fixture

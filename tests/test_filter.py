@@ -26,7 +26,8 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 from cli_assertions import assert_one_error
-from typer.testing import CliRunner
+from stage_project import REPO, build_project, run
+from stage_project import assert_ok as _ok
 
 from pipeline.grasp_closing import closing_geometry, closing_signs, closing_targets
 from pipeline.grasp_table import grasp_table, hand_meta
@@ -42,9 +43,7 @@ from pipeline.physics_assets import (
 )
 from pipeline.stability import Protocol, StabilityWorld
 from schemas.grasps import FILTER_COLUMN_NAMES, write_grasps
-from stages.cli import app
 
-REPO = Path(__file__).resolve().parents[1]
 SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
 JAW = "gen_parallel_jaw"
 BOX = "somo+box_4cm"
@@ -56,32 +55,12 @@ ROOT_T = np.array([0.0, 0.0, -0.075])
 Q_TOUCH = 0.02
 
 
-def run(*args: str):
-    return CliRunner().invoke(app, list(args))
-
-
-def _ok(result) -> None:
-    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
-
-
 @pytest.fixture(scope="module")
 def project(tmp_path_factory) -> Path:
     """A project with the jaw gripper and the 4 cm box built into its stores."""
-    root = tmp_path_factory.mktemp("filter") / "proj"
-    (root / "data" / "hands").mkdir(parents=True)
-    (root / "data" / "objects" / "somo").mkdir(parents=True)
-    shutil.copy(REPO / "params.yaml", root / "params.yaml")
-    shutil.copytree(REPO / "data" / "hands" / JAW, root / "data" / "hands" / JAW)
-    shutil.copytree(REPO / "data" / "objects" / "somo" / "box_4cm",
-                    root / "data" / "objects" / "somo" / "box_4cm")
-    old = Path.cwd()
-    os.chdir(root)
-    try:
-        _ok(run("hands", "build", "--n-points", "128"))
-        _ok(run("objects", "build", "--n-points", "8192"))
-    finally:
-        os.chdir(old)
-    return root
+    return build_project(tmp_path_factory.mktemp("filter") / "proj",
+                         params=(REPO / "params.yaml").read_text(), hands=[JAW],
+                         objects=["somo/box_4cm"])
 
 
 @pytest.fixture
