@@ -143,3 +143,25 @@ def raw_chunk_writer(arr: zarr.Array) -> Callable[[int, np.ndarray], None] | Non
         asyncio.run(store.set(key, proto.from_array_like(block.view(np.uint8).reshape(-1))))
 
     return write
+
+
+def write_single_group(path: Path, spec: GroupSpec, arrays: dict[str, np.ndarray],
+                       attrs: dict[str, Any]) -> None:
+    """Write one validated group as its own store at ``path`` (atomic); ``schema`` and
+    ``schema_version`` attributes are added from ``spec``."""
+    attrs = {"schema": spec.kind, "schema_version": spec.version, **attrs}
+    validate_group(arrays, attrs, spec, path=path)
+    with atomic_path(path) as tmp:
+        g = zarr.open_group(str(tmp), mode="w")
+        for k, v in arrays.items():
+            g.create_array(k, data=v, chunks=_chunks(v) if v.size else (1,) * max(1, v.ndim))
+        g.attrs.update(attrs)
+
+
+def read_single_group(path: Path, spec: GroupSpec, *, what: str, fix: str) -> StoredGroup:
+    """Read and validate a one-group store written by :func:`write_single_group`."""
+    g = open_zarr_group(path, what=what, fix=fix)
+    arrays = {k: g[k] for k in g.array_keys()}
+    attrs = dict(g.attrs)
+    dims = validate_group(arrays, attrs, spec, path=path)
+    return StoredGroup(Path(path).stem, {k: a[...] for k, a in arrays.items()}, attrs, dims)

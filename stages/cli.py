@@ -5,6 +5,8 @@ from __future__ import annotations
 import typer
 
 from stages import augment as augment_stage
+from stages import embed as embed_stage
+from stages import encoder as encoder_stage
 from stages import filter as filter_stage
 from stages import grasps, hands, objects, prior
 
@@ -18,6 +20,8 @@ app.add_typer(grasps.app, name="grasps")
 app.command("prior")(prior.prior)
 app.command("augment")(augment_stage.augment)
 app.command("filter")(filter_stage.filter_grasps)
+app.add_typer(encoder_stage.app, name="encoder")
+app.command("embed")(embed_stage.embed)
 
 
 def main() -> None:
