@@ -141,3 +141,48 @@ stages:
       - filter.protocol
     outs:
       - artifacts/filter/grasps.parquet
+
+  # The frozen shape encoder. Its corpus (pipeline/shape_corpus.py) comes from pybullet_data and
+  # the project's generators only, never from data/hands: adding a hand does not retrain it.
+  encoder:
+    cmd: somo-data encoder pretrain
+    deps:
+      - pipeline/shape_corpus.py
+      - pipeline/shape_encoder.py
+      - pipeline/shape_frames.py
+      - pipeline/shape_pretraining.py
+      - pipeline/encoder_checkpoint.py
+      - pipeline/hand_generator.py
+      - pipeline/object_generator.py
+      - pipeline/link_geometry.py
+      - stages/encoder.py
+    params:
+      - seed
+      - encoder
+    outs:
+      - artifacts/encoder/encoder.safetensors
+      - artifacts/encoder/encoder.json:
+          cache: false
+
+  # One store per hand / object, keyed by (inputs, encoder digest, parameters): a rerun after a
+  # new hand embeds only that hand (the folder persists between runs).
+  embed:
+    cmd: somo-data embed
+    deps:
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - ${embed.checkpoint}
+      - pipeline/embedding.py
+      - pipeline/shape_encoder.py
+      - pipeline/shape_frames.py
+      - pipeline/encoder_checkpoint.py
+      - stages/embed.py
+      - schemas/embeddings.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - embed
+    outs:
+      - artifacts/embed:
+          persist: true

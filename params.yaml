@@ -79,3 +79,35 @@ filter:
     object_damping: 0.0        # object linear/angular damping (free body, gravity off)
     max_displacement: 0.02     # m, stable if |end - start| <= this (D(R,O): 2 cm)
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)
+
+encoder:                       # the frozen shape encoder (TripoSG VAE architecture), pretrained locally
+  preset: tiny                 # tiny | small | triposg (the released architecture, 28.5 M encoder parameters)
+  overrides: {}                # EncoderConfig fields replacing the preset's (pipeline/shape_encoder.py)
+  checkpoint: artifacts/encoder/encoder.safetensors   # `encoder pretrain` output; its report: encoder.json
+  cache: .cache/encoder_corpus # corpus shapes (surface samples + SDF labels) by mesh content (survives reruns)
+  device: auto                 # auto (CUDA when present) | cpu | cuda
+  holdout: 0.1                 # fraction of the corpus held out for the reconstruction report
+  corpus:                      # pipeline/shape_corpus.py CorpusConfig: pybullet_data + generated shapes only
+    n_random_objects: 300      # pybullet_data/random_urdfs objects (of 1000)
+    n_generated_hands: 12      # random generated hands whose links join the corpus
+    n_object_variants: 2       # random anisotropic variants of each generated default object
+    n_surface: 8192            # surface points (+ normals) per shape
+    n_queries: 16384           # SDF-labelled query points per shape
+  pretrain:                    # pipeline/shape_pretraining.py PretrainConfig (other fields: their defaults)
+    steps: 600
+    batch: 16
+    lr: 1.0e-3
+    queries: 1024              # SDF queries per shape per step
+    kl_weight: 1.0e-3
+    truncation: 0.1            # SDF clamp, unit-ball units
+
+embed:
+  dir: artifacts/embed         # hands/<hand>.zarr, objects/<object id>.zarr (schemas/embeddings.py)
+  checkpoint: artifacts/encoder/encoder.safetensors   # or one written by `somo-data encoder load`
+  link_tokens: 64              # M FPS queries per link cloud; the link token pools their latent means
+  link_pool: mean              # mean | single (M = 1)
+  object_points: 2048          # N points of the object cloud given to the encoder
+  object_tokens: 64            # P patch tokens per object
+  partial_views: 4             # one-side partial clouds per object (0 = none)
+  partial_keep: 0.5            # fraction of the cloud each partial view keeps
+  device: auto                 # auto (CUDA when present) | cpu | cuda

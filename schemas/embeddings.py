@@ -1,5 +1,5 @@
 """Schema of the ``embed`` stage outputs: ``<embed.dir>/hands/<hand>.zarr`` and
-``<embed.dir>/objects/<dataset>/<name>.zarr``, one store per hand and per object.
+``<embed.dir>/objects/<object id>.zarr``, one store per hand and per object.
 
 Latents are the frozen encoder's posterior means (C = 64 channels). Link tokens are computed in
 each link's own frame after normalising its K points to the unit ball (``center``, ``scale``:
@@ -54,7 +54,7 @@ OBJECT_EMBEDDING = GroupSpec(
         ArraySpec("partial_scale", "float64", ("V",), "each view's own s_O, m"),
     ),
     attrs=(
-        AttrSpec("object_id", str, doc="dataset/name"),
+        AttrSpec("object_id", str, doc="object id (dataset+name)"),
         AttrSpec("mesh_hash", str, doc="objects store mesh hash"),
         *_COMMON_ATTRS,
     ),

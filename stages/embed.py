@@ -90,7 +90,7 @@ def _prune(folder: Path, keep: set[Path]) -> None:
 def embed(hand: Annotated[list[str] | None, typer.Option(
               help="only these hands (repeatable) [default: every hand]")] = None,
           object_id: Annotated[list[str] | None, typer.Option(
-              "--object", help="only these objects, dataset/name (repeatable)")] = None,
+              "--object", help="only these objects, object ids as in artifacts/objects.parquet (repeatable)")] = None,
           checkpoint: Annotated[Path | None, typer.Option(
               help="encoder checkpoint [params: embed.checkpoint]")] = None,
           partial_views: Annotated[int | None, typer.Option(
@@ -141,7 +141,7 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
     for o in object_id or []:
         if o not in object_ids:
             raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
-                              fix="use a dataset/name id from artifacts/objects.parquet")
+                              fix="use an object id from artifacts/objects.parquet (dataset+name)")
     if not hand and not object_id:  # full run: remove embeddings of hands/objects that are gone
         _prune(out_d / "hands", {out_d / "hands" / f"{h}.zarr" for h in hand_names})
         _prune(out_d / "objects", {_object_path(out_d, o) for o in object_ids})
