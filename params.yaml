@@ -91,14 +91,15 @@ encoder:                       # the frozen shape encoder (TripoSG VAE architect
     n_random_objects: 300      # pybullet_data/random_urdfs objects (of 1000)
     n_generated_hands: 12      # random generated hands whose links join the corpus
     n_object_variants: 2       # random anisotropic variants of each generated default object
-    n_surface: 8192            # surface points (+ normals) per shape
-    n_queries: 16384           # SDF-labelled query points per shape
+    n_surface: 4096            # surface points (+ normals) per shape
+    n_queries: 8192            # SDF-labelled query points per shape
   pretrain:                    # pipeline/shape_pretraining.py PretrainConfig (other fields: their defaults)
-    steps: 600
-    batch: 16
+    steps: 1200
+    batch: 8
     lr: 1.0e-3
     queries: 1024              # SDF queries per shape per step
-    kl_weight: 1.0e-3
+    kl_weight: 1.0e-4
+    init_logvar: -6.0          # a fresh model's posterior starts narrow (std 0.05)
     truncation: 0.1            # SDF clamp, unit-ball units
 
 embed:

@@ -13,7 +13,7 @@ shape). The number of input points N and of latent tokens M vary between steps s
 serves 512-point link clouds and larger object clouds, with few or many tokens.
 
 Loss: L1 between the decoder's raw head and ``clamp(sdf, ±t) / t`` (t = ``truncation``), plus
-``kl_weight`` × KL. Metrics: occupancy IoU (sdf < 0 = inside) on uniform and on near-surface
+``kl_weight`` × KL; a fresh model's posterior starts narrow (``init_logvar``). Metrics: occupancy IoU (sdf < 0 = inside) on uniform and on near-surface
 query points, and the mean absolute SDF error within the truncation band.
 """
 
@@ -50,15 +50,16 @@ class PretrainConfig:
     params.yaml)."""
 
     steps: int = 1200
-    batch: int = 16
+    batch: int = 8
     lr: float = 1e-3                     # AdamW peak learning rate
     warmup: int = 50                     # linear warm-up steps, then cosine to lr_final
     lr_final: float = 1e-4
     weight_decay: float = 0.0
     grad_clip: float = 1.0
-    kl_weight: float = 1e-3
+    kl_weight: float = 1e-4
+    init_logvar: float = -6.0            # initial log-variance bias of a fresh model (see below)
     truncation: float = 0.1              # unit-ball units
-    queries: int = 2048                  # SDF queries per shape per step
+    queries: int = 1024                  # SDF queries per shape per step
     point_counts: tuple[int, ...] = (512, 1024, 2048)   # input N, one drawn per step
     token_counts: tuple[int, ...] = (64, 128, 256)      # latent M, one drawn per step
     scale_range: tuple[float, float] = (0.75, 1.0)
@@ -157,6 +158,11 @@ def pretrain(records: Sequence[ShapeSample], enc_cfg: EncoderConfig, cfg: Pretra
     torch.manual_seed(cfg.seed)
     if model is None:
         model = ShapeVAE(enc_cfg, decoder=True)
+        # Start with a narrow posterior (std e^-3): at PyTorch's default init the sample noise
+        # (std ~1) drowns the latents and a CPU-length run learns little (held-out IoU 0.01
+        # vs 0.27 after 200 steps on the default corpus, measured).
+        with torch.no_grad():
+            model.quant.bias[enc_cfg.latent_channels:] = cfg.init_logvar
     model = model.to(device).train()
     if cfg.freeze_encoder:
         model.encoder.requires_grad_(False)
