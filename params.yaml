@@ -94,12 +94,13 @@ encoder:                       # the frozen shape encoder (TripoSG VAE architect
     n_surface: 4096            # surface points (+ normals) per shape
     n_queries: 8192            # SDF-labelled query points per shape
   pretrain:                    # pipeline/shape_pretraining.py PretrainConfig (other fields: their defaults)
-    steps: 1200
+    steps: 800
     batch: 8
     lr: 1.0e-3
     queries: 1024              # SDF queries per shape per step
     kl_weight: 1.0e-4
     init_logvar: -6.0          # a fresh model's posterior starts narrow (std 0.05)
+    contrastive_weight: 0.1    # InfoNCE between the pooled tokens of two point subsets of a shape
     truncation: 0.1            # SDF clamp, unit-ball units
 
 embed:

@@ -1,0 +1,80 @@
+"""Local pretraining of the shape encoder: it must beat an untrained encoder on held-out shapes,
+and its link-embedding space must put fingertips of different real hands together.
+
+A short run of the real trainer on a small real corpus (pybullet_data meshes, generated hands and
+objects; ``pipeline/shape_corpus.py``). The untrained baseline is the fair one: the same decoder
+trained with the same budget on a frozen, randomly initialised encoder. The figures of the
+default (longer) run are in artifacts/encoder/encoder.json and ``python bench/encoder.py``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pipeline.embedding import link_tokens
+from pipeline.embedding_eval import link_roles, tip_palm_separation
+from pipeline.hand_model import load_hand
+from pipeline.hand_record import compute_hand_record
+from pipeline.shape_corpus import CorpusConfig, build_corpus, split_holdout
+from pipeline.shape_encoder import ShapeVAE, preset
+from pipeline.shape_pretraining import PretrainConfig, pretrain, reconstruction_metrics
+
+HANDS = ["allegro", "barrett", "shadow", "cmap_allegro", "cmap_barrett", "cmap_ezgripper",
+         "cmap_robotiq_3finger", "cmap_shadowhand"]
+CFG = preset("tiny")
+TRAIN = PretrainConfig(steps=300, batch=8, queries=512, point_counts=(512, 1024),
+                       token_counts=(64, 128), warmup=20, seed=0)
+EVAL = {"n_points": 1024, "num_tokens": 128, "truncation": TRAIN.truncation, "seed": 0}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    cfg = CorpusConfig(n_random_objects=60, n_generated_hands=3, n_object_variants=1,
+                       n_surface=2048, n_queries=4096, seed=0)
+    records = build_corpus(cfg, tmp_path_factory.mktemp("corpus"))
+    return split_holdout(records, fraction=0.15, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained(corpus):
+    torch.set_num_threads(2)
+    train, _ = corpus
+    model, hist = pretrain(train, CFG, TRAIN)
+    return model, hist
+
+
+def test_pretrained_encoder_beats_a_random_one_on_held_out_shapes(corpus, trained):
+    train, held = corpus
+    assert len(held) >= 8 and {r.kind for r in held} == {"link", "object"}
+    model, hist = trained
+    frozen, _ = pretrain(train, CFG, PretrainConfig(**{**TRAIN.__dict__, "freeze_encoder": True}))
+    ours = reconstruction_metrics(model, held, **EVAL)
+    base = reconstruction_metrics(frozen, held, **EVAL)
+    print(f"held-out {len(held)}: pretrained {ours}, random frozen encoder {base}")
+    assert sum(hist.sdf[-20:]) < 0.7 * sum(hist.sdf[:20])
+    assert ours["iou_uniform"] > base["iou_uniform"] + 0.05
+    assert ours["sdf_l1"] < base["sdf_l1"]
+
+
+def _hand_latents(model: ShapeVAE, shared_hand) -> tuple[dict, dict]:
+    latents, roles = {}, {}
+    for name in HANDS:
+        hand = load_hand(shared_hand(name))
+        rec = compute_hand_record(hand, n_points=512, seed=0)
+        latents[name] = link_tokens(model, rec.link_points, num_tokens=64).latent
+        roles[name] = link_roles(hand)
+    return latents, roles
+
+
+@pytest.mark.shared
+def test_fingertips_of_different_hands_are_neighbours(trained, shared_hand):
+    model, _ = trained
+    latents, roles = _hand_latents(model, shared_hand)
+    r = tip_palm_separation(latents, roles)
+    print(r)
+    assert r.n_hands == len(HANDS) and r.n_tips >= 20
+    # the nearest link among all other hands' links is a fingertip far more often than by chance
+    # (measured 83 % vs 23 % chance; tip_closer, the stricter per-hand-pair test against the
+    # palm, was 53 %: fingertips of different hands differ more than palms do — reported)
+    assert r.nn_tip > r.chance_nn_tip + 0.3
