@@ -17,7 +17,7 @@ from pipeline.hand_model import HandModel, palm_link
 
 def link_roles(hand: HandModel) -> tuple[list[int], int]:
     """(fingertip token indices, palm token index) of ``hand``."""
-    parents = set(int(p) for p in hand.token_parent if p >= 0)
+    parents = {int(p) for p in hand.token_parent if p >= 0}
     palm = hand.token_links.index(palm_link(hand))
     tips = [i for i in range(len(hand.token_links)) if i not in parents and i != palm]
     return tips, palm
