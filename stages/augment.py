@@ -30,7 +30,7 @@ import torch
 import typer
 from tqdm import tqdm
 
-from pipeline.errors import InputError, ParamsError, SchemaError
+from pipeline.errors import InputError, ParamsError
 from pipeline.grasp_synthesis import SynthesisConfig, augment_from_seeds, synthesize
 from pipeline.grasp_table import grasp_table, hand_meta
 from pipeline.hands_store import open_hands_store, read_hand
@@ -44,6 +44,7 @@ from stages.common import (
     package_version,
     pick_device,
     reports_errors,
+    require_in_stores,
     stderr_is_tty,
     user_path,
 )
@@ -171,16 +172,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     n_workers = n_workers if n_workers > 0 else default_workers()
     hand_names = open_hands_store(hands_store)
     object_names = open_objects_store(objects_store)
-    for h in hand or []:
-        if h not in hand_names:
-            raise SchemaError(f"hand {h!r} is not in the hands store (it has {hand_names})",
-                              path=hands_store, fix="add its folder to data/hands/ and run "
-                                                    "`somo-data hands build`")
-    for o in object_id or []:
-        if o not in object_names:
-            raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
-                              fix="add its folder to data/objects/ and run "
-                                  "`somo-data objects build`")
+    require_in_stores(hand, hand_names, hands_store, object_id, object_names, objects_store)
 
     jobs: list[tuple[str, str, Any]] = []   # (hand, object, None | (root_pose, q))
     if from_file is not None:

@@ -80,3 +80,21 @@ def warn(msg: str) -> None:
 
 def stderr_is_tty() -> bool:
     return sys.stderr.isatty()
+
+
+def require_in_stores(hands: list[str] | None, hand_names: list[str], hands_store: Path,
+                      objects: list[str] | None = None, object_ids: list[str] | None = None,
+                      objects_store: Path | None = None) -> None:
+    """Every ``--hand`` / ``--object`` a user chose must be in its store (else SchemaError)."""
+    from pipeline.errors import SchemaError
+
+    for h in hands or []:
+        if h not in hand_names:
+            raise SchemaError(f"hand {h!r} is not in the hands store (it has {hand_names})",
+                              path=hands_store, fix="add its folder to data/hands/ and run "
+                                                    "`somo-data hands build`")
+    for o in objects or []:
+        if o not in (object_ids or []):
+            raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
+                              fix="add its folder to data/objects/ and run "
+                                  "`somo-data objects build`")

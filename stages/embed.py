@@ -30,13 +30,13 @@ from pipeline.embedding import (
     partial_directions,
 )
 from pipeline.encoder_checkpoint import load_encoder
-from pipeline.errors import ParamsError, SchemaError
+from pipeline.errors import ParamsError
 from pipeline.hands_store import open_hands_store, read_hand
 from pipeline.objects_store import open_objects_store, read_object
 from pipeline.params import option_or_param, param, resolve_path
 from pipeline.zarr_store import read_single_group, write_single_group
 from schemas.embeddings import HAND_EMBEDDING, OBJECT_EMBEDDING
-from stages.common import context, echo, pick_device, reports_errors
+from stages.common import context, echo, pick_device, reports_errors, require_in_stores
 
 
 def array_hash(*arrays: np.ndarray) -> str:
@@ -133,15 +133,7 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
 
     hand_names = open_hands_store(hands_store)
     object_ids = open_objects_store(objects_store)
-    for h in hand or []:
-        if h not in hand_names:
-            raise SchemaError(f"hand {h!r} is not in the hands store (it has {hand_names})",
-                              path=hands_store, fix="add its folder to data/hands/ and run "
-                                                    "`somo-data hands build`")
-    for o in object_id or []:
-        if o not in object_ids:
-            raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
-                              fix="use an object id from artifacts/objects.parquet (dataset+name)")
+    require_in_stores(hand, hand_names, hands_store, object_id, object_ids, objects_store)
     if not hand and not object_id:  # full run: remove embeddings of hands/objects that are gone
         _prune(out_d / "hands", {out_d / "hands" / f"{h}.zarr" for h in hand_names})
         _prune(out_d / "objects", {_object_path(out_d, o) for o in object_ids})
