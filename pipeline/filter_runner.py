@@ -1,9 +1,11 @@
 """Run stability tests in worker processes: one pybullet world per worker, work units of one
 (hand, object) pair each, a dead worker reported and replaced while the run goes on.
 
-The main process hands out :class:`Unit` s (contiguous chunks of one pair's grasps) to idle
-workers, preferring a unit of the pair the worker already has loaded (a world is built once per
-pair and worker and reset between grasps, never reloaded). Each worker writes the unit and row
+The main process prepares :class:`Unit` s (contiguous chunks of one pair's grasps: the unit of
+resume) and hands them out to idle workers in pieces of at most ``piece`` grasps, preferring a
+piece of the pair the worker already has loaded (a world is built once per pair and worker and
+reset between grasps, never reloaded); small pieces keep every worker busy to the end of a run
+(whole units of 20 grasps on 2 workers left one idle for a fifth of a 100-grasp run). Each worker writes the unit and row
 it is simulating into shared memory *before* each test, so when a worker dies (a segfault in the
 engine, the OOM killer) the main process knows which grasp killed it: that row is marked
 ``crashed``, the unit's remaining rows go back to the queue, and a fresh worker takes the slot.
@@ -28,9 +30,10 @@ from typing import Callable
 
 import numpy as np
 
-from pipeline.physics_assets import ObjectBody, PhysicsHand
+from pipeline.physics_bodies import ObjectBody, PhysicsHand
 
 _POLL = 0.2            # s between liveness checks while waiting for results
+PIECE = 4              # grasps per dispatch (≈ 1 s of simulation)
 
 
 @dataclass(frozen=True)
@@ -59,11 +62,15 @@ class Unit:
     def prepared(self) -> bool:
         return self.q_start is not None
 
-    def subset(self, keep: np.ndarray) -> "Unit":
+    def subset(self, keep: np.ndarray | slice) -> "Unit":
         if not self.prepared:
             return Unit(self.uid, self.pair, self.rows[keep])
         return Unit(self.uid, self.pair, self.rows[keep], self.q_start[keep],
                     self.q_target[keep], self.object_pose[keep])
+
+    def pieces(self, size: int) -> list["Unit"]:
+        """The unit as consecutive pieces of at most ``size`` rows (same ``uid``)."""
+        return [self.subset(slice(i, i + size)) for i in range(0, len(self.rows), size)]
 
 
 @dataclass(frozen=True)
@@ -159,11 +166,11 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
               workers: int, log_dir: Path,
               prepare: Callable[[Unit], Unit],
               on_row: Callable[[int, RowResult], None],
-              on_unit: Callable[[int], None]) -> None:
-    """Simulate every unit's rows in ``workers`` processes.
+              on_unit: Callable[[int], None], piece: int = PIECE) -> None:
+    """Simulate every unit's rows in ``workers`` processes, ``piece`` rows per dispatch.
 
     ``prepare(unit)`` returns the unit with its start/target/pose arrays; it runs in the main
-    process, ahead of need (up to ``workers`` units are kept ready while the workers simulate),
+    process, ahead of need (two pieces per worker are kept ready while the workers simulate),
     so the preparation overlaps the simulation. ``on_row(uid, result)`` is called in the main
     process for every row (also for crashed rows); ``on_unit(uid)`` once all rows of a unit
     have been reported. Returns when every row of every unit has a result.
@@ -179,13 +186,23 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
         if not len(u.rows):
             on_unit(u.uid)
     slots = [_Slot(ctx, i, protocol, outbox, current, log_dir)
-             for i in range(min(workers, max(1, len(pending))))]
+             for i in range(min(workers, max(1, sum(-(-len(u.rows) // max(1, piece))
+                                                     for u in pending))))]
+
+    def prepare_at(i: int) -> None:
+        """Prepare pending[i] and put its pieces in its place."""
+        pending.rotate(-i)
+        u = pending.popleft()
+        pending.extendleft(reversed(prepare(u).pieces(max(1, piece))))
+        pending.rotate(i)
 
     def take(i: int) -> Unit:
+        if not pending[i].prepared:
+            prepare_at(i)
         pending.rotate(-i)
         u = pending.popleft()
         pending.rotate(i)
-        return u if u.prepared else prepare(u)
+        return u
 
     def dispatch(s: _Slot) -> None:
         if not pending:
@@ -193,18 +210,19 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
             return
         same = [i for i, u in enumerate(pending) if u.pair == s.pair]
         ready = [i for i in same if pending[i].prepared]
-        u = take(ready[0] if ready else same[0] if same else 0)
+        other = [i for i, u in enumerate(pending) if u.prepared]
+        u = take(ready[0] if ready else same[0] if same else other[0] if other else 0)
         s.unit, s.pair = u, u.pair
         s.inbox.put((u, assets[u.pair]))
 
     def prefetch() -> bool:
-        """Prepare the next unprepared unit if fewer than ``workers`` are ready."""
-        if sum(u.prepared for u in pending) >= len(slots):
+        """Prepare the next unprepared unit if fewer than two pieces per worker are ready."""
+        if sum(u.prepared for u in pending) >= 2 * len(slots):
             return False
         i = next((i for i, u in enumerate(pending) if not u.prepared), None)
         if i is None:
             return False
-        pending[i] = prepare(pending[i])
+        prepare_at(i)
         return True
 
     def record(uid: int, res: RowResult) -> None:

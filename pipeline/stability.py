@@ -4,7 +4,9 @@ Protocol (``../shared/reference/stability_protocol.md``; every number is a field
 :class:`Protocol`, the defaults in ``params.yaml`` are D(R,O)'s where they are physical):
 
 1. **World.** Gravity off. The hand's root frame is the simulator's fixed base at the world
-   origin (the six virtual root joints are removed: exact, where Isaac holds them with PD); the
+   origin (the six virtual root joints are removed: exact, where Isaac holds them with PD), the
+   hand loaded as one fixed-base body per branch of its root (exact, and 1.5× faster:
+   :func:`pipeline.physics_assets.weld_branches`); the
    object — the objects stage's convex decomposition, mass and inertia from its density — is
    placed at ``inv(T_root)``, i.e. the grasp's relative pose. Friction ``friction`` on every hand
    link and on the object, no restitution, no rolling/spinning friction.
@@ -41,13 +43,14 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.physics_assets import ObjectBody, PhysicsHand
+from pipeline.physics_bodies import ObjectBody, PhysicsHand
 
 PUSH_ORDER = ("+x", "+y", "+z", "-x", "-y", "-z")
 _PUSH_DIRS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
                       dtype=np.float64)
-PROTOCOL_VERSION = 1
-CLEARANCE_MARGIN = 0.02  # m added to hand reach + object radius (collision margins, safety)     # bump when the simulation code changes what a test computes
+PROTOCOL_VERSION = 2      # bump when the simulation code changes what a test computes
+CLEARANCE_MARGIN = 0.02   # m added to hand reach + object radius (collision margins, safety)
+_HAND_GROUP, _OBJECT_GROUP = 1, 2    # pybullet collision filter groups
 
 
 @dataclass(frozen=True)
@@ -141,8 +144,9 @@ def _matrix(quat_xyzw) -> np.ndarray:
 
 
 class StabilityWorld:
-    """One pybullet world (``p.DIRECT``) holding one hand and one object; reused for every grasp
-    of that pair (reset by ``restoreState``, never reloaded)."""
+    """One pybullet world (``p.DIRECT``) holding one hand (``bodies``: its pybullet bodies, one
+    per branch; ``joints``: (body, joint index) per canonical joint) and one object; reused for
+    every grasp of that pair (reset by ``restoreState``, never reloaded)."""
 
     def __init__(self, protocol: Protocol, hand: PhysicsHand, obj: ObjectBody,
                  object_file: Path) -> None:
@@ -161,24 +165,36 @@ class StabilityWorld:
                                         numSubSteps=protocol.substeps,
                                         numSolverIterations=protocol.solver_iterations,
                                         deterministicOverlappingPairs=1)
-            self.hand = c.loadURDF(str(hand.urdf), useFixedBase=True,
-                                   flags=p.URDF_USE_INERTIA_FROM_FILE | p.URDF_MERGE_FIXED_LINKS
-                                   | p.URDF_IGNORE_VISUAL_SHAPES)
+            flags = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_MERGE_FIXED_LINKS \
+                | p.URDF_IGNORE_VISUAL_SHAPES
+            self.bodies = [c.loadURDF(str(f), useFixedBase=True, flags=flags)
+                           for f in (hand.bodies or (hand.urdf,))]
         index = {}
-        for i in range(c.getNumJoints(self.hand)):
-            info = c.getJointInfo(self.hand, i)
-            index[info[1].decode()] = (i, info[2])
+        for b in self.bodies:
+            for i in range(c.getNumJoints(b)):
+                info = c.getJointInfo(b, i)
+                index[info[1].decode()] = (b, i, info[2])
         missing = [n for n in hand.joint_names if n not in index]
         if missing:
             raise RuntimeError(f"pybullet did not load joints {missing} of {hand.urdf}")
-        self.joints = [index[n][0] for n in hand.joint_names]
-        prismatic = np.array([index[n][1] == p.JOINT_PRISMATIC for n in hand.joint_names])
-        self.forces = np.where(prismatic, protocol.max_force, protocol.max_torque).tolist()
-        for li in range(-1, c.getNumJoints(self.hand)):
-            c.changeDynamics(self.hand, li, lateralFriction=protocol.friction,
-                             spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
-        for j in self.joints:
-            c.changeDynamics(self.hand, j, jointDamping=protocol.joint_damping)
+        self.joints = [index[n][:2] for n in hand.joint_names]     # (body, joint index)
+        prismatic = np.array([index[n][2] == p.JOINT_PRISMATIC for n in hand.joint_names])
+        forces = np.where(prismatic, protocol.max_force, protocol.max_torque)
+        # per body: its joint indices and their positions in the canonical order
+        self.groups = []
+        for b in self.bodies:
+            pos = [k for k, (bk, _) in enumerate(self.joints) if bk == b]
+            if pos:
+                self.groups.append((b, [self.joints[k][1] for k in pos], np.array(pos),
+                                    forces[pos].tolist()))
+        for b in self.bodies:
+            for li in range(-1, c.getNumJoints(b)):
+                c.changeDynamics(b, li, lateralFriction=protocol.friction,
+                                 spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
+                # hand bodies touch the object only, never each other (no self-collision)
+                c.setCollisionFilterGroupMask(b, li, _HAND_GROUP, _OBJECT_GROUP)
+        for b, j in self.joints:
+            c.changeDynamics(b, j, jointDamping=protocol.joint_damping)
         # the object: one rigid body from the convex parts, base frame = object frame
         with stdout_to_stderr():
             shapes = c.createCollisionShape(p.GEOM_MESH, fileName=str(object_file))
@@ -189,6 +205,7 @@ class StabilityWorld:
                                         baseInertialFramePosition=obj.com.tolist(),
                                         baseInertialFrameOrientation=_quat_xyzw(
                                             obj.inertia_rotation))
+        c.setCollisionFilterGroupMask(self.object, -1, _OBJECT_GROUP, _HAND_GROUP)
         c.changeDynamics(self.object, -1, lateralFriction=protocol.friction,
                          spinningFriction=0.0, rollingFriction=0.0, restitution=0.0,
                          linearDamping=protocol.object_damping,
@@ -228,8 +245,8 @@ class StabilityWorld:
         c, p, pr = self.client, self.p, self.protocol
         cid = c._client
         c.restoreState(self.state)
-        for j, v in zip(self.joints, q_start):
-            c.resetJointState(self.hand, j, float(v), 0.0)
+        for (b, j), v in zip(self.joints, q_start):
+            c.resetJointState(b, j, float(v), 0.0)
         W = object_pose @ self.inertial                       # COM frame in the world
         c.resetBasePositionAndOrientation(self.object, W[:3, 3].tolist(), _quat_xyzw(W[:3, :3]))
         c.resetBaseVelocity(self.object, [0, 0, 0], [0, 0, 0])
@@ -237,8 +254,6 @@ class StabilityWorld:
         n_ramp = max(1, round(pr.ramp / pr.dt))
         n_push = round(pr.push_time / pr.dt)
         total = n_grasp + 6 * n_push
-        kp = [pr.position_gain] * len(self.joints)
-        kd = [pr.velocity_gain] * len(self.joints)
         q_start = np.asarray(q_start, dtype=np.float64)
         q_target = np.asarray(q_target, dtype=np.float64)
         push_world = object_pose[:3, :3] @ _PUSH_DIRS.T * (pr.push_scale * self.mass)  # (3, 6)
@@ -258,11 +273,14 @@ class StabilityWorld:
         for i in range(total):
             if i < n_ramp:
                 a = (i + 1) / n_ramp
-                p.setJointMotorControlArray(self.hand, self.joints, p.POSITION_CONTROL,
-                                            targetPositions=(q_start + a * (q_target - q_start)
-                                                             ).tolist(),
-                                            forces=self.forces, positionGains=kp,
-                                            velocityGains=kd, physicsClientId=cid)
+                target = q_start + a * (q_target - q_start)
+                for body, idx, pos, force in self.groups:
+                    p.setJointMotorControlArray(body, idx, p.POSITION_CONTROL,
+                                                targetPositions=target[pos].tolist(),
+                                                forces=force,
+                                                positionGains=[pr.position_gain] * len(idx),
+                                                velocityGains=[pr.velocity_gain] * len(idx),
+                                                physicsClientId=cid)
             if i >= n_grasp:
                 pos = traj[i]
                 push(obj, -1, force_lists[(i - n_grasp) // n_push], pos.tolist(), world_frame,
@@ -282,9 +300,11 @@ class StabilityWorld:
         disp = np.linalg.norm(np.diff(ends, axis=0), axis=1)
         end = traj[-1]
         max_d = float(np.linalg.norm(traj[n_grasp:] - start, axis=1).max())
-        q_end = np.array([s[0] for s in c.getJointStates(self.hand, self.joints)])
+        q_end = np.empty(len(self.joints))
+        for body, idx, pos, _ in self.groups:
+            q_end[pos] = [s[0] for s in c.getJointStates(body, idx)]
         T_obj = self._object_pose()
-        contacts = {pt[3] for pt in c.getContactPoints(self.hand, self.object)}
+        contacts = {(b, pt[3]) for b in self.bodies for pt in c.getContactPoints(b, self.object)}
         return TestResult(disp, float(np.linalg.norm(end - start)), max_d,
                           float(np.linalg.norm(end - np.asarray(initial))), q_end,
                           np.linalg.inv(T_obj), len(contacts), exited_at)

@@ -53,6 +53,11 @@ BOX = "somo+box_4cm"
 # q = 0.02 makes them touch its faces.
 ROOT_T = np.array([0.0, 0.0, -0.075])
 Q_TOUCH = 0.02
+# the held grasp: pads 2.5 mm short of the faces, the protocol's squeeze closes them on the box.
+# A start already touching is knife-edge in pybullet (measured: a 0.1 mm shift of the box, or
+# the order of the jaws in the URDF, decides between held and squeezed out); from 1.5 to 4 mm
+# short it is held under every shift and order tried.
+Q_HOLD = 0.0175
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +117,7 @@ def jaw_world_inputs(project: Path, cases: list[tuple[float, float]]):
 
 
 def test_physics_sanity(in_project):
-    cases = [(Q_TOUCH, 0.0),        # pads on the box faces
+    cases = [(Q_HOLD, 0.0),         # pads just short of the box faces
              (0.0, 0.0),            # jaws 2 cm from the faces
              (Q_TOUCH, 0.10),       # the hand 10 cm beside the box
              (0.035, 0.0)]          # pads 1.5 cm inside the box
@@ -127,13 +132,13 @@ def test_physics_sanity(in_project):
     disp = np.array(a.column("displacement").to_pylist())
     assert disp[0] < 0.002 and disp[1] > 0.1 and disp[2] > 0.1
     pen = np.array(a.column("penetration").to_pylist())
-    assert pen[0] < 1e-3 and pen[1] == 0 and pen[2] == 0
+    assert pen[0] == 0 and pen[1] == 0 and pen[2] == 0
     assert 0.013 < pen[3] < 0.017                       # 1.5 cm: the pads' depth in the box
     # both jaws close by +q (the generator's ground truth), from geometry alone
     assert a.column("closing_sign").to_pylist()[0] == [1, 1]
     # held: the jaws stop on the box faces, the object stays between them
     q_set = np.array(a.column("q_settled").to_pylist()[0])
-    assert np.all(np.abs(q_set - Q_TOUCH) < 0.003)
+    assert np.all(np.abs(q_set - Q_TOUCH) < 0.002)
     assert a.column("contacts_settled").to_pylist()[0] >= 2
     # the same input twice (and with another worker count) → the same result, bit for bit
     for c in FILTER_COLUMN_NAMES:
@@ -148,7 +153,7 @@ def test_result_does_not_depend_on_history(in_project):
     """A world reused across grasps gives each grasp the result of a fresh world."""
     proto = Protocol(push_time=0.3, grasp_time=0.6)
     ph, body, cache, outer, inner, T = jaw_world_inputs(
-        in_project, [(0.035, 0.0), (Q_TOUCH, 0.0), (0.0, 0.0)])
+        in_project, [(0.035, 0.0), (Q_HOLD, 0.0), (0.0, 0.0)])
     w = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
     seq = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(3)]
     w.close()
@@ -373,7 +378,7 @@ def test_a_hand_never_seen_runs(tmp_path, monkeypatch):
 def test_early_exit_equals_full_simulation(in_project):
     """Stopping once the object is out of reach for good gives the full run's displacements."""
     ph, body, cache, outer, inner, T = jaw_world_inputs(
-        in_project, [(0.0, 0.0), (Q_TOUCH, 0.10), (Q_TOUCH, 0.0), (0.03, 0.0)])
+        in_project, [(0.0, 0.0), (Q_TOUCH, 0.10), (Q_HOLD, 0.0), (0.03, 0.0)])
     runs = {}
     for early in (False, True):
         w = StabilityWorld(Protocol(early_exit=early), ph, body, write_parts_obj(body, cache))
@@ -387,3 +392,71 @@ def test_early_exit_equals_full_simulation(in_project):
         assert abs(a.displacement - b.displacement) < 1e-9
         assert abs(a.max_displacement - b.max_displacement) < 1e-9
         assert abs(a.drift - b.drift) < 1e-9
+
+
+def _free_motion(files: list[Path], joint_names: tuple[str, ...], q0: np.ndarray,
+                 target: np.ndarray, steps: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Joint values (J,) and link frames {link: (4, 4)} after ``steps`` steps of position
+    control from ``q0`` to ``target``, the hand loaded as the bodies ``files``, no object."""
+    import pybullet as p
+
+    from pipeline.stability import stdout_to_stderr
+    with stdout_to_stderr():
+        cid = p.connect(p.DIRECT)
+    try:
+        p.setGravity(0, 0, 0, physicsClientId=cid)
+        p.setPhysicsEngineParameter(fixedTimeStep=0.01, numSubSteps=2, physicsClientId=cid)
+        flags = p.URDF_USE_INERTIA_FROM_FILE | p.URDF_MERGE_FIXED_LINKS
+        with stdout_to_stderr():
+            bodies = [p.loadURDF(str(f), useFixedBase=True, flags=flags, physicsClientId=cid)
+                      for f in files]
+        index, links = {}, {}
+        for b in bodies:
+            for i in range(-1, p.getNumJoints(b, physicsClientId=cid)):   # no hand-hand contact
+                p.setCollisionFilterGroupMask(b, i, 1, 2, physicsClientId=cid)
+            for i in range(p.getNumJoints(b, physicsClientId=cid)):
+                info = p.getJointInfo(b, i, physicsClientId=cid)
+                index[info[1].decode()] = (b, i)
+                links[info[12].decode()] = (b, i)
+        for n, v in zip(joint_names, q0):
+            b, i = index[n]
+            p.changeDynamics(b, i, jointDamping=0.0, physicsClientId=cid)
+            p.resetJointState(b, i, float(v), 0.0, physicsClientId=cid)
+        for n, v in zip(joint_names, target):
+            b, i = index[n]
+            p.setJointMotorControl2(b, i, p.POSITION_CONTROL, targetPosition=float(v), force=1.0,
+                                    positionGain=0.1, velocityGain=1.0, physicsClientId=cid)
+        for _ in range(steps):
+            p.stepSimulation(physicsClientId=cid)
+        q = np.array([p.getJointState(*index[n], physicsClientId=cid)[0] for n in joint_names])
+        frames = {}
+        for name, (b, i) in links.items():
+            pos, orn = p.getLinkState(b, i, physicsClientId=cid)[4:6]
+            T = np.eye(4)
+            T[:3, :3] = np.array(p.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            T[:3, 3] = pos
+            frames[name] = T
+        return q, frames
+    finally:
+        p.disconnect(cid)
+
+
+def test_branch_bodies_move_like_the_whole_hand(tmp_path):
+    """The hand simulated as one fixed-base body per branch of its root (the filter's speed-up)
+    follows the same equations of motion as the whole hand in one body: after 2 s of position
+    control from random joint values, every joint value and link frame agrees to 1e-9."""
+    urdf = write_hand(preset("four_finger"), tmp_path / "four")
+    hand = load_hand(urdf.parent)
+    ph = physics_hand_urdf(hand, tmp_path / "cache")
+    assert len(ph.bodies) >= 5                       # the palm + one body per finger
+    rng = np.random.default_rng(0)
+    lo = np.array([j.lower for j in (hand.robot.joint_map[n] for n in hand.joint_names)])
+    hi = np.array([j.upper for j in (hand.robot.joint_map[n] for n in hand.joint_names)])
+    q0, target = rng.uniform(lo, hi), rng.uniform(lo, hi)
+    q_whole, f_whole = _free_motion([ph.urdf], ph.joint_names, q0, target, 200)
+    q_split, f_split = _free_motion(list(ph.bodies), ph.joint_names, q0, target, 200)
+    assert np.abs(q_whole - q0).max() > 0.1          # the joints did move
+    np.testing.assert_allclose(q_split, q_whole, atol=1e-9)
+    assert set(f_split) == set(f_whole)
+    for name in f_whole:
+        np.testing.assert_allclose(f_split[name], f_whole[name], atol=1e-9, err_msg=name)
