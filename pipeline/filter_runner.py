@@ -162,6 +162,67 @@ class _Slot:
         self.proc.start()
 
 
+class _Pending:
+    """Work not yet handed out, per (hand, object) pair in input order; within a pair, the
+    prepared pieces come first, then the units still to prepare."""
+
+    def __init__(self, units: list[Unit], prepare: Callable[[Unit], Unit], piece: int) -> None:
+        self.queues: dict[tuple[str, str], deque[Unit]] = {}
+        for u in units:
+            self.queues.setdefault(u.pair, deque()).append(u)
+        self.ready = dict.fromkeys(self.queues, 0)       # prepared pieces at each queue's front
+        self.n_ready = 0
+        self.n_pieces = sum(-(-len(u.rows) // piece) for u in units)
+        self._prepare, self._piece = prepare, piece
+
+    def __bool__(self) -> bool:
+        return bool(self.queues)
+
+    def _prepare_in(self, pair: tuple[str, str]) -> bool:
+        q, k = self.queues[pair], self.ready[pair]
+        if k == len(q):
+            return False
+        q.rotate(-k)
+        pieces = self._prepare(q.popleft()).pieces(self._piece)
+        q.extendleft(reversed(pieces))
+        q.rotate(k)
+        self.ready[pair] += len(pieces)
+        self.n_ready += len(pieces)
+        return True
+
+    def prepare_next(self, prefer: list) -> bool:
+        """Prepare one unit: of a pair in ``prefer`` that has none ready, else the first one
+        still unprepared. False when everything is prepared."""
+        for pair in prefer:
+            if pair in self.queues and not self.ready[pair] and self._prepare_in(pair):
+                return True
+        return any(self._prepare_in(pair) for pair in list(self.queues))
+
+    def choose(self, current: tuple[str, str] | None, held: set) -> tuple[str, str]:
+        """The pair to take from: ``current`` (the worker's loaded world), else the first pair
+        no other worker holds (fewer world builds), else the first."""
+        if current in self.queues:
+            return current
+        return next((p for p in self.queues if p not in held), next(iter(self.queues)))
+
+    def take(self, pair: tuple[str, str]) -> Unit:
+        if not self.ready[pair]:
+            self._prepare_in(pair)
+        q = self.queues[pair]
+        u = q.popleft()
+        self.ready[pair] -= 1
+        self.n_ready -= 1
+        if not q:
+            del self.queues[pair], self.ready[pair]
+        return u
+
+    def put_back(self, u: Unit) -> None:
+        """A prepared piece returned (its worker died): first of its pair."""
+        self.queues.setdefault(u.pair, deque()).appendleft(u)
+        self.ready[u.pair] = self.ready.get(u.pair, 0) + 1
+        self.n_ready += 1
+
+
 def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], protocol: dict, *,
               workers: int, log_dir: Path,
               prepare: Callable[[Unit], Unit],
@@ -181,49 +242,27 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
     outbox = ctx.Queue()
     current = ctx.Array("q", [-1] * (2 * max(1, workers)), lock=False)
     remaining = {u.uid: set(u.rows.tolist()) for u in units}
-    pending: deque[Unit] = deque(u for u in units if len(u.rows))
+    pending = _Pending([u for u in units if len(u.rows)], prepare, max(1, piece))
     for u in units:
         if not len(u.rows):
             on_unit(u.uid)
     slots = [_Slot(ctx, i, protocol, outbox, current, log_dir)
-             for i in range(min(workers, max(1, sum(-(-len(u.rows) // max(1, piece))
-                                                     for u in pending))))]
-
-    def prepare_at(i: int) -> None:
-        """Prepare pending[i] and put its pieces in its place."""
-        pending.rotate(-i)
-        u = pending.popleft()
-        pending.extendleft(reversed(prepare(u).pieces(max(1, piece))))
-        pending.rotate(i)
-
-    def take(i: int) -> Unit:
-        if not pending[i].prepared:
-            prepare_at(i)
-        pending.rotate(-i)
-        u = pending.popleft()
-        pending.rotate(i)
-        return u
+             for i in range(min(workers, max(1, pending.n_pieces)))]
 
     def dispatch(s: _Slot) -> None:
         if not pending:
             s.unit = None
             return
-        same = [i for i, u in enumerate(pending) if u.pair == s.pair]
-        ready = [i for i in same if pending[i].prepared]
-        other = [i for i, u in enumerate(pending) if u.prepared]
-        u = take(ready[0] if ready else same[0] if same else other[0] if other else 0)
+        held = {o.pair for o in slots if o is not s and o.unit is not None}
+        u = pending.take(pending.choose(s.pair, held))
         s.unit, s.pair = u, u.pair
         s.inbox.put((u, assets[u.pair]))
 
     def prefetch() -> bool:
-        """Prepare the next unprepared unit if fewer than two pieces per worker are ready."""
-        if sum(u.prepared for u in pending) >= 2 * len(slots):
+        """Prepare one more unit if fewer than two pieces per worker are ready."""
+        if pending.n_ready >= 2 * len(slots):
             return False
-        i = next((i for i, u in enumerate(pending) if not u.prepared), None)
-        if i is None:
-            return False
-        prepare_at(i)
-        return True
+        return pending.prepare_next([s.pair for s in slots])
 
     def record(uid: int, res: RowResult) -> None:
         left = remaining.get(uid)
@@ -280,7 +319,7 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
                     todo &= unit.rows != crashed
                     record(unit.uid, RowResult(crashed, "crashed", why))
                 if todo.any():
-                    pending.appendleft(unit.subset(todo))
+                    pending.put_back(unit.subset(todo))
                 fresh = _Slot(ctx, s.slot, protocol, outbox, current, log_dir)
                 slots[s.slot] = fresh
                 dispatch(fresh)

@@ -146,7 +146,7 @@ def _matrix(quat_xyzw) -> np.ndarray:
 class StabilityWorld:
     """One pybullet world (``p.DIRECT``) holding one hand (``bodies``: its pybullet bodies, one
     per branch; ``joints``: (body, joint index) per canonical joint) and one object; reused for
-    every grasp of that pair (reset by ``restoreState``, never reloaded)."""
+    every grasp of that pair (joints reset, the object body re-created; never reloaded)."""
 
     def __init__(self, protocol: Protocol, hand: PhysicsHand, obj: ObjectBody,
                  object_file: Path) -> None:
@@ -201,20 +201,25 @@ class StabilityWorld:
         self.inertial = np.eye(4)
         self.inertial[:3, :3] = obj.inertia_rotation
         self.inertial[:3, 3] = obj.com
-        self.object = c.createMultiBody(baseMass=obj.mass, baseCollisionShapeIndex=shapes,
-                                        baseInertialFramePosition=obj.com.tolist(),
-                                        baseInertialFrameOrientation=_quat_xyzw(
-                                            obj.inertia_rotation))
-        c.setCollisionFilterGroupMask(self.object, -1, _OBJECT_GROUP, _HAND_GROUP)
-        c.changeDynamics(self.object, -1, lateralFriction=protocol.friction,
-                         spinningFriction=0.0, rollingFriction=0.0, restitution=0.0,
-                         linearDamping=protocol.object_damping,
-                         angularDamping=protocol.object_damping,
-                         localInertiaDiagonal=obj.inertia_diagonal.tolist())
+        self._object_args = dict(baseMass=obj.mass, baseCollisionShapeIndex=shapes,
+                                 baseInertialFramePosition=obj.com.tolist(),
+                                 baseInertialFrameOrientation=_quat_xyzw(obj.inertia_rotation))
+        self._object_dynamics = dict(lateralFriction=protocol.friction, spinningFriction=0.0,
+                                     rollingFriction=0.0, restitution=0.0,
+                                     linearDamping=protocol.object_damping,
+                                     angularDamping=protocol.object_damping,
+                                     localInertiaDiagonal=obj.inertia_diagonal.tolist())
+        self.object = self._new_object()
         self.mass = obj.mass
         # beyond this distance of its COM from the root, the object cannot touch the hand
         self.clearance = hand.reach + obj.radius + CLEARANCE_MARGIN
-        self.state = c.saveState()
+
+    def _new_object(self) -> int:
+        c = self.client
+        body = c.createMultiBody(**self._object_args)
+        c.setCollisionFilterGroupMask(body, -1, _OBJECT_GROUP, _HAND_GROUP)
+        c.changeDynamics(body, -1, **self._object_dynamics)
+        return body
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -244,7 +249,11 @@ class StabilityWorld:
         """
         c, p, pr = self.client, self.p, self.protocol
         cid = c._client
-        c.restoreState(self.state)
+        # a fresh object body: pybullet keeps contact manifolds (points, warm-start impulses)
+        # across restoreState, which made a test depend on the grasps run before it; removing
+        # the body drops them, so every test starts from the same engine state
+        c.removeBody(self.object)
+        self.object = self._new_object()
         for (b, j), v in zip(self.joints, q_start):
             c.resetJointState(b, j, float(v), 0.0)
         W = object_pose @ self.inertial                       # COM frame in the world

@@ -150,19 +150,32 @@ def test_physics_sanity(in_project):
 
 
 def test_result_does_not_depend_on_history(in_project):
-    """A world reused across grasps gives each grasp the result of a fresh world."""
+    """A world reused across grasps gives each grasp the result of a fresh world, in any order
+    (what makes a resumed run, or one split differently over the workers, equal an
+    uninterrupted one). The cases are touching and penetrating starts, where pybullet's
+    contact caches decided the outcome before the object body was re-created per test."""
     proto = Protocol(push_time=0.3, grasp_time=0.6)
-    ph, body, cache, outer, inner, T = jaw_world_inputs(
-        in_project, [(0.035, 0.0), (Q_HOLD, 0.0), (0.0, 0.0)])
-    w = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
-    seq = [w.test(outer[i], inner[i], np.linalg.inv(T[i])) for i in range(3)]
-    w.close()
-    fresh = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
-    alone = fresh.test(outer[1], inner[1], np.linalg.inv(T[1]))
-    fresh.close()
-    assert seq[1].displacement == alone.displacement
-    np.testing.assert_array_equal(seq[1].q_settled, alone.q_settled)
-    np.testing.assert_array_equal(seq[1].root_settled, alone.root_settled)
+    cases = [(0.021, 0.0), (Q_TOUCH, 0.0), (0.019, 0.001), (Q_HOLD, 0.0), (0.022, -0.001)]
+    ph, body, cache, outer, inner, T = jaw_world_inputs(in_project, cases)
+    obj_file = write_parts_obj(body, cache)
+
+    def fresh(i: int):
+        w = StabilityWorld(proto, ph, body, obj_file)
+        try:
+            return w.test(outer[i], inner[i], np.linalg.inv(T[i]))
+        finally:
+            w.close()
+
+    alone = [fresh(i) for i in range(len(cases))]
+    for order in (range(len(cases)), reversed(range(len(cases)))):
+        w = StabilityWorld(proto, ph, body, obj_file)
+        for i in order:
+            r = w.test(outer[i], inner[i], np.linalg.inv(T[i]))
+            assert r.displacement == alone[i].displacement, i
+            np.testing.assert_array_equal(r.push_displacement, alone[i].push_displacement)
+            np.testing.assert_array_equal(r.q_settled, alone[i].q_settled)
+            np.testing.assert_array_equal(r.root_settled, alone[i].root_settled)
+        w.close()
 
 
 # --------------------------------------------------------------------------- resume, crashes
