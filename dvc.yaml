@@ -124,6 +124,7 @@ stages:
       - artifacts/objects.zarr
       - data/hands
       - pipeline/physics_assets.py
+      - pipeline/physics_bodies.py
       - pipeline/grasp_closing.py
       - pipeline/stability.py
       - pipeline/filter_runner.py

@@ -4,7 +4,8 @@ For the ``allegro`` and ``shadow`` hands of ../shared/assets/hands on a fixed gr
 grasps synthesised once by the augment library (seed 0, ``N_PER_OBJECT`` per object on 5 objects
 of ../shared/assets/objects) and kept in .cache/bench/filter/ — runs the real CLI with 2
 workers and with 1 and prints tests/s of the simulation phase, wall time of the whole command
-and the stable fraction.
+and the stable fraction; then the same grasps in this process without workers, the reference
+for how fast the machine is at that moment (a shared VM's speed drifts).
 
     python bench/filter.py [N_PER_OBJECT]
 """
@@ -70,6 +71,46 @@ def run_filter(proj: Path, grasps: Path, workers: int) -> tuple[float, float, st
     return rate, wall, f"{stable.group(1)}/{stable.group(2)}"
 
 
+def one_process_rate(proj: Path, grasps: Path) -> float:
+    """Tests/s of the same grasps simulated in this process, no workers: the reference for the
+    machine's speed at the time (this VM's drifts by up to 1.7x within an hour)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipeline.hand_model import load_hand
+    from pipeline.hands_store import read_hand
+    from pipeline.objects_store import read_object
+    from pipeline.physics_assets import object_body_parts, physics_hand_urdf, write_parts_obj
+    from pipeline.stability import Protocol, StabilityWorld
+    from stages.filter import _closer, _targets, hand_folder, pose_matrices, q_matrix
+
+    table = pq.read_table(grasps)
+    hand = table.column("hand")[0].as_py()
+    stores, cache = proj / "artifacts", proj / ".cache" / "physics"
+    sh = read_hand(stores / "hands.zarr", hand)
+    folder = hand_folder(sh, proj / "data" / "hands", proj, stores / "hands.zarr")
+    ph = physics_hand_urdf(load_hand(folder, hand), cache)
+    closer, T = _closer(sh), pose_matrices(table)
+    objs = table.column("object").to_numpy(zero_copy_only=False)
+    proto, n, busy = Protocol(), 0, 0.0
+    for oid in sorted(set(objs.tolist())):
+        idx = np.flatnonzero(objs == oid)
+        so = read_object(stores / "objects.zarr", oid)
+        body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
+                                 so.arrays["hull_offsets"][...], float(so.attrs["density"]))
+        _, _, outer, inner = _targets(closer, sh, so, q_matrix(table.take(pa.array(idx))),
+                                      T[idx], proto)
+        world = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
+        for i in range(len(idx)):
+            t = time.perf_counter()
+            world.test(outer[i], inner[i], np.linalg.inv(T[idx[i]]))
+            busy += time.perf_counter() - t
+            n += 1
+        world.close()
+    return n / busy
+
+
 def main() -> None:
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 20
     proj = bench_project("filter", HANDS, OBJECTS)
@@ -81,6 +122,9 @@ def main() -> None:
         for w in (2, 1):
             rate, wall, stable = run_filter(proj, g, w)
             print(f"{hand:10s} {w:7d} {rate:8.2f} {wall:7.1f} {stable:>8s}", flush=True)
+        ref = one_process_rate(proj, g)
+        print(f"{hand:10s} {'none':>7s} {ref:8.2f}   (one process, simulation only: the "
+              "machine's speed now)", flush=True)
 
 
 if __name__ == "__main__":
