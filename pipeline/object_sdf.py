@@ -5,7 +5,11 @@ Convention: **positive outside, negative inside** (metres, object frame).
 Building (:func:`build_sdf_grid`), from the object's dense oriented surface samples:
 
 1. *Surface voxels*: grid points within one step of a sample.
-2. *Inside*: an exact ray-casting test (trimesh ``contains``) for watertight meshes; otherwise
+2. *Inside*: the generalised winding number (``igl.fast_winding_number``, inside iff
+   ``|w| > 0.5``) for watertight meshes — exact for them and deterministic, where trimesh's
+   embree ray test (``contains``) changed 8-10 k of 200 k answers between two calls on the same
+   mesh and counted the overlap of two closed shells as outside (a union of convex pieces such
+   as pybullet's teddy: 22 k of its 64³ grid points); otherwise
    the grid points not reachable from the grid border without crossing surface voxels (a flood
    fill, robust to holes smaller than a voxel).
 3. *Magnitude*: the Euclidean distance transform to the surface voxels (``scipy.ndimage``),
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numpy as np
 import torch
 import trimesh
@@ -56,7 +61,9 @@ def build_sdf_grid(mesh: trimesh.Trimesh, surface: np.ndarray, watertight: bool,
     surf = ndimage.binary_dilation(surf, iterations=1)
     # 2. inside
     if watertight:
-        inside = mesh.contains(g).reshape(R, R, R)
+        w = igl.fast_winding_number(np.asarray(mesh.vertices, dtype=np.float64),
+                                    np.asarray(mesh.faces, dtype=np.int64), g)
+        inside = (np.abs(w) > 0.5).reshape(R, R, R)
     else:
         labels, _ = ndimage.label(~surf)
         border = np.unique(np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(),

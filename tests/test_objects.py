@@ -76,6 +76,25 @@ def test_split_vertex_mesh_is_repaired(tmp_path):
     assert om.mesh.volume == pytest.approx(s.volume, rel=1e-6)
 
 
+def test_sdf_inside_test_is_deterministic_and_counts_overlapping_shells_inside():
+    """A closed mesh made of two overlapping boxes (as a union of convex pieces is): the
+    overlap is inside, and building the grid twice gives the same values (trimesh's embree
+    ray test got the overlap wrong and changed answers between calls)."""
+    a = trimesh.creation.box((0.06, 0.03, 0.03))
+    b = trimesh.creation.box((0.03, 0.03, 0.06))
+    m = trimesh.util.concatenate([a, b])
+    assert m.is_watertight
+    surf = surface_sample(m, 65536, 0)
+    v1, o, h = build_sdf_grid(m, surf, True, resolution=48, margin=0.02)
+    v2, _, _ = build_sdf_grid(m, surf, True, resolution=48, margin=0.02)
+    np.testing.assert_array_equal(v1, v2)
+    sdf = SDFGrid.from_numpy(v1, o, h)
+    d = sdf(torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 0.008], [0.02, 0.0, 0.0],
+                          [0.0, 0.0, 0.02], [0.02, 0.0, 0.02]], dtype=torch.float32))
+    assert (d[:4] < -0.002).all()        # the overlap and both arms: inside
+    assert d[4] > 0.002                  # the corner between the arms: outside
+
+
 def test_sdf_matches_analytic_sphere_and_is_differentiable():
     m = trimesh.creation.icosphere(subdivisions=4, radius=0.04)
     surf = surface_sample(m, 65536, 0)
