@@ -180,13 +180,16 @@ class StabilityWorld:
         self.joints = [index[n][:2] for n in hand.joint_names]     # (body, joint index)
         prismatic = np.array([index[n][2] == p.JOINT_PRISMATIC for n in hand.joint_names])
         forces = np.where(prismatic, protocol.max_force, protocol.max_torque)
-        # per body: its joint indices and their positions in the canonical order
+        # per body: its joint indices, their positions in the canonical order, and the motor
+        # arguments (force limits, gains) for setJointMotorControlArray
         self.groups = []
         for b in self.bodies:
             pos = [k for k, (bk, _) in enumerate(self.joints) if bk == b]
             if pos:
                 self.groups.append((b, [self.joints[k][1] for k in pos], np.array(pos),
-                                    forces[pos].tolist()))
+                                    dict(forces=forces[pos].tolist(),
+                                         positionGains=[protocol.position_gain] * len(pos),
+                                         velocityGains=[protocol.velocity_gain] * len(pos))))
         for b in self.bodies:
             for li in range(-1, c.getNumJoints(b)):
                 c.changeDynamics(b, li, lateralFriction=protocol.friction,
@@ -283,13 +286,10 @@ class StabilityWorld:
             if i < n_ramp:
                 a = (i + 1) / n_ramp
                 target = q_start + a * (q_target - q_start)
-                for body, idx, pos, force in self.groups:
+                for body, idx, pos, motor in self.groups:
                     p.setJointMotorControlArray(body, idx, p.POSITION_CONTROL,
                                                 targetPositions=target[pos].tolist(),
-                                                forces=force,
-                                                positionGains=[pr.position_gain] * len(idx),
-                                                velocityGains=[pr.velocity_gain] * len(idx),
-                                                physicsClientId=cid)
+                                                physicsClientId=cid, **motor)
             if i >= n_grasp:
                 pos = traj[i]
                 push(obj, -1, force_lists[(i - n_grasp) // n_push], pos.tolist(), world_frame,
