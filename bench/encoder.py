@@ -10,7 +10,7 @@
    same VAE at initialisation, and the fair baseline — a decoder trained with the same budget on
    a frozen *random* encoder (``freeze_encoder``) — IoU and SDF L1.
 3. Link-embedding neighbours on the hands of ../shared/assets/hands (never in the corpus):
-   fingertips vs palms across hands (``pipeline/embedding_eval.py``), pretrained vs random.
+   fingertips vs palms across hands (``pipeline/shape/evaluation.py``), pretrained vs random.
 """
 
 from __future__ import annotations
@@ -28,13 +28,13 @@ import numpy as np
 import torch
 import yaml
 
-from pipeline.embedding import link_tokens, object_tokens
-from pipeline.embedding_eval import link_roles, tip_palm_separation
-from pipeline.encoder_checkpoint import load_encoder, load_vae
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import compute_hand_record
-from pipeline.shape_encoder import PRESETS, ShapeVAE
-from pipeline.shape_pretraining import PretrainConfig, pretrain, reconstruction_metrics
+from pipeline.shape.embedding import link_tokens, object_tokens
+from pipeline.shape.evaluation import link_roles, tip_palm_separation
+from pipeline.shape.checkpoint import load_encoder, load_vae
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
+from pipeline.shape.encoder import PRESETS, ShapeVAE
+from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 
 SHARED_HANDS = ROOT.parent / "shared" / "assets" / "hands"
 
@@ -75,7 +75,7 @@ def throughput(model: ShapeVAE, params: dict) -> None:
 
 
 def reconstruction(ckpt: Path, report: dict, holdout: float, baseline: bool) -> None:
-    from pipeline.shape_corpus import CorpusConfig, build_corpus, split_holdout
+    from pipeline.shape.corpus import CorpusConfig, build_corpus, split_holdout
 
     pc = PretrainConfig.from_dict(report["pretrain"])
     corpus_cfg = {k: v for k, v in report["corpus"].items()

@@ -35,11 +35,11 @@ def grasp_set(proj: Path, hand: str, n_per_object: int) -> Path:
     import numpy as np
     import pyarrow as pa
 
-    from pipeline.grasp_synthesis import SynthesisConfig, synthesize
-    from pipeline.grasp_table import grasp_table, hand_meta
-    from pipeline.hands_store import read_hand
-    from pipeline.kinematics import HandKinematics
-    from pipeline.objects_store import open_objects_store, read_object
+    from pipeline.synthesis.optimize import SynthesisConfig, synthesize
+    from pipeline.grasps.table import grasp_table, hand_meta
+    from pipeline.hands.store import read_hand
+    from pipeline.hands.kinematics import HandKinematics
+    from pipeline.objects.store import open_objects_store, read_object
     from schemas.grasps import write_grasps
 
     out = proj / f"grasps_{hand}_{n_per_object}.parquet"
@@ -78,11 +78,11 @@ def one_process_rate(proj: Path, grasps: Path) -> float:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipeline.hand_model import load_hand
-    from pipeline.hands_store import read_hand
-    from pipeline.objects_store import read_object
-    from pipeline.physics_assets import object_body_parts, physics_hand_urdf, write_parts_obj
-    from pipeline.stability import Protocol, StabilityWorld
+    from pipeline.hands.model import load_hand
+    from pipeline.hands.store import read_hand
+    from pipeline.objects.store import read_object
+    from pipeline.physics.assets import object_body_parts, physics_hand_urdf, write_parts_obj
+    from pipeline.physics.stability import Protocol, StabilityWorld
     from stages.filter import _closer, _targets, hand_folder, pose_matrices, q_matrix
 
     table = pq.read_table(grasps)

@@ -50,7 +50,7 @@ def generate(variant: str, path: Path, n: int, store: Path, hand: str) -> None:
     import torch
     from scipy.spatial.transform import Rotation
 
-    from pipeline.hands_store import read_hand
+    from pipeline.hands.store import read_hand
 
     sh = read_hand(store, hand)
     lo, hi = sh.arrays["joint_lower"], sh.arrays["joint_upper"]
@@ -147,9 +147,9 @@ def main() -> None:
                     help="also time torch.load(weights_only=True) of each file")
     a = ap.parse_args()
 
-    from pipeline.hand_model import load_hand
-    from pipeline.hand_record import compute_hand_record
-    from pipeline.hands_store import write_hands
+    from pipeline.hands.model import load_hand
+    from pipeline.hands.record import compute_hand_record
+    from pipeline.hands.store import write_hands
 
     hand = load_hand(a.hand)
     with tempfile.TemporaryDirectory() as d:

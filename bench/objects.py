@@ -15,9 +15,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.object_folder import discover_objects  # noqa: E402
-from pipeline.object_record import compute_object_record  # noqa: E402
-from pipeline.objects_store import open_objects_store, write_objects  # noqa: E402
+from pipeline.objects.folder import discover_objects  # noqa: E402
+from pipeline.objects.record import compute_object_record  # noqa: E402
+from pipeline.objects.store import open_objects_store, write_objects  # noqa: E402
 
 
 def main() -> None:

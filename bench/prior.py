@@ -20,11 +20,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.hand_model import load_hand  # noqa: E402
-from pipeline.hand_record import compute_hand_record  # noqa: E402
-from pipeline.hands_store import read_hand, write_hands  # noqa: E402
-from pipeline.kinematics import HandKinematics  # noqa: E402
-from pipeline.prior import PriorConfig, sample_joints  # noqa: E402
+from pipeline.hands.model import load_hand  # noqa: E402
+from pipeline.hands.record import compute_hand_record  # noqa: E402
+from pipeline.hands.store import read_hand, write_hands  # noqa: E402
+from pipeline.hands.kinematics import HandKinematics  # noqa: E402
+from pipeline.hands.prior import PriorConfig, sample_joints  # noqa: E402
 from stages.prior import write_prior  # noqa: E402
 
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.errors import SchemaError
+from pipeline.core.errors import SchemaError
 
 Dim = str | int
 

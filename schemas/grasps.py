@@ -40,8 +40,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from pipeline.atomic import atomic_path
-from pipeline.errors import SchemaError
+from pipeline.core.atomic import atomic_path
+from pipeline.core.errors import SchemaError
 from schemas.core import ArraySpec, AttrSpec, GroupSpec, validate_group, validate_table
 
 META_KEY = b"somo"
@@ -82,7 +82,7 @@ GRASPS_SCHEMA = pa.schema([
 
 # Optional column groups: a grasps file may carry any of these after the required columns
 # (declared here once; readers check their types, writers keep this order).
-# The stability filter (`somo-data filter`, pipeline/stability.py) adds FILTER_COLUMNS; grasp
+# The stability filter (`somo-data filter`, pipeline/physics/stability.py) adds FILTER_COLUMNS; grasp
 # synthesis (`somo-data augment`) adds ENERGY_COLUMNS.
 N_PUSHES = 6
 FILTER_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
@@ -452,7 +452,7 @@ def read_grasps(path: Path, hands_store: Path | None = None) -> tuple[pa.Table, 
 
 def check_hands_match(meta: dict[str, Any], hands_store: Path, path: Path) -> None:
     """SchemaError unless every hand of the file has the store's joint names and content hash."""
-    from pipeline.hands_store import open_hands_store, read_hand
+    from pipeline.hands.store import open_hands_store, read_hand
 
     names = open_hands_store(hands_store)
     for h, m in meta["hands"].items():
@@ -518,7 +518,7 @@ def validate_grasps(path: Path, store: Path) -> dict[str, Any]:
 
 def open_cmap_store(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """(arrays (zarr arrays, not loaded), attrs) of a contact-map sidecar, validated."""
-    from pipeline.zarr_store import open_zarr_group
+    from pipeline.store.zarr_groups import open_zarr_group
 
     path = Path(path)
     g = open_zarr_group(path, what="contact-map store",

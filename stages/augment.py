@@ -2,7 +2,7 @@
 
 From scratch (default): ``augment.per_object`` grasps of every hand in the hands store (or
 ``--hand``) on every object of the objects store (or ``--object``), synthesised by
-:func:`pipeline.grasp_synthesis.synthesize` (DexGraspNet/DFC energy, automatic contact
+:func:`pipeline.synthesis.optimize.synthesize` (DexGraspNet/DFC energy, automatic contact
 candidates; parameters ``augment.synthesis`` in ``params.yaml``). From seeds (``--from FILE``):
 MultiDex-style growth — ``--copies`` perturbed, re-optimised copies of each seed grasp (the
 stable rows of a filter output, or every row of a plain grasps file).
@@ -30,13 +30,13 @@ import torch
 import typer
 from tqdm import tqdm
 
-from pipeline.errors import InputError, ParamsError
-from pipeline.grasp_synthesis import SynthesisConfig, augment_from_seeds, synthesize
-from pipeline.grasp_table import grasp_table, hand_meta
-from pipeline.hands_store import open_hands_store, read_hand
-from pipeline.kinematics import HandKinematics
-from pipeline.objects_store import open_objects_store, read_object
-from pipeline.params import option_or_param, param
+from pipeline.core.errors import InputError, ParamsError
+from pipeline.synthesis.optimize import SynthesisConfig, augment_from_seeds, synthesize
+from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.hands.store import open_hands_store, read_hand
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.objects.store import open_objects_store, read_object
+from pipeline.core.params import option_or_param, param
 from schemas.grasps import ENERGY_COLUMN_NAMES, read_grasps, write_grasps
 from stages.common import (
     context,
@@ -58,7 +58,7 @@ def load_config(params: dict[str, Any], root: Path) -> SynthesisConfig:
     if unknown:
         raise ParamsError(f"unknown augment.synthesis key(s) {unknown}",
                           path=root / "params.yaml",
-                          fix="use the fields of SynthesisConfig in pipeline/grasp_synthesis.py")
+                          fix="use the fields of SynthesisConfig in pipeline/synthesis/optimize.py")
     try:
         cfg = SynthesisConfig(**{k: type(getattr(SynthesisConfig(), k))(v)
                                  for k, v in raw.items()})

@@ -11,8 +11,8 @@ from typing import Any, TypeVar
 import torch
 import typer
 
-from pipeline.errors import ParamsError, SomoError
-from pipeline.params import load_params, project_root
+from pipeline.core.errors import ParamsError, SomoError
+from pipeline.core.params import load_params, project_root
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -86,7 +86,7 @@ def require_in_stores(hands: list[str] | None, hand_names: list[str], hands_stor
                       objects: list[str] | None = None, object_ids: list[str] | None = None,
                       objects_store: Path | None = None) -> None:
     """Every ``--hand`` / ``--object`` a user chose must be in its store (else SchemaError)."""
-    from pipeline.errors import SchemaError
+    from pipeline.core.errors import SchemaError
 
     for h in hands or []:
         if h not in hand_names:

@@ -22,19 +22,19 @@ import numpy as np
 import typer
 import zarr
 
-from pipeline.embedding import (
+from pipeline.shape.embedding import (
     POOLS,
     link_tokens,
     object_tokens,
     partial_cloud,
     partial_directions,
 )
-from pipeline.encoder_checkpoint import load_encoder
-from pipeline.errors import ParamsError
-from pipeline.hands_store import open_hands_store, read_hand
-from pipeline.objects_store import open_objects_store, read_object
-from pipeline.params import option_or_param, param, resolve_path
-from pipeline.zarr_store import read_single_group, write_single_group
+from pipeline.shape.checkpoint import load_encoder
+from pipeline.core.errors import ParamsError
+from pipeline.hands.store import open_hands_store, read_hand
+from pipeline.objects.store import open_objects_store, read_object
+from pipeline.core.params import option_or_param, param, resolve_path
+from pipeline.store.zarr_groups import read_single_group, write_single_group
 from schemas.embeddings import HAND_EMBEDDING, OBJECT_EMBEDDING
 from stages.common import context, echo, pick_device, reports_errors, require_in_stores
 

@@ -2,7 +2,7 @@
 
 ``encoder pretrain`` (the ``encoder`` DVC stage) trains a TripoSG-architecture VAE at a small
 preset on a corpus that depends only on the installed packages and the project's code
-(``pipeline/shape_corpus.py``: pybullet_data's objects and robot link meshes, generated hands and
+(``pipeline/shape/corpus.py``: pybullet_data's objects and robot link meshes, generated hands and
 objects), never on ``data/hands``: adding a hand does not retrain the encoder, it only embeds
 the new hand's links. It writes the checkpoint (encoder + decoder, config and digests in its
 metadata) and a JSON report with the held-out reconstruction quality.
@@ -25,12 +25,12 @@ import torch
 import typer
 from tqdm import tqdm
 
-from pipeline.atomic import atomic_path
-from pipeline.encoder_checkpoint import encoder_digest, load_encoder, save_checkpoint
-from pipeline.errors import ParamsError
-from pipeline.params import param, resolve_path
-from pipeline.shape_encoder import PRESETS, ShapeVAE, count_parameters, preset
-from pipeline.shape_pretraining import PretrainConfig, pretrain, reconstruction_metrics
+from pipeline.core.atomic import atomic_path
+from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
+from pipeline.core.errors import ParamsError
+from pipeline.core.params import param, resolve_path
+from pipeline.shape.encoder import PRESETS, ShapeVAE, count_parameters, preset
+from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 from stages.common import (
     context,
     echo,
@@ -76,7 +76,7 @@ def pretrain_cmd(
             help="auto | cpu | cuda [params: encoder.device]")] = None,
 ) -> None:
     """Pretrain the shape VAE on the local corpus; report held-out reconstruction."""
-    from pipeline.shape_corpus import (
+    from pipeline.shape.corpus import (
         CorpusConfig,
         build_corpus,
         corpus_digest,

@@ -1,5 +1,5 @@
 """``somo-data filter``: the ``filter`` DVC stage — every grasp through the pybullet stability
-test (protocol: :mod:`pipeline.stability`, parameters ``filter.protocol`` in ``params.yaml``).
+test (protocol: :mod:`pipeline.physics.stability`, parameters ``filter.protocol`` in ``params.yaml``).
 
 Reads a grasps Parquet (``schemas/grasps.py``), the hands store and the objects store; writes a
 grasps Parquet with every selected input row kept and the filter columns added
@@ -28,28 +28,28 @@ import torch
 import typer
 from tqdm import tqdm
 
-from pipeline.atomic import atomic_path
-from pipeline.errors import InputError, ParamsError, SchemaError
-from pipeline.filter_runner import PairAssets, RowResult, Unit, run_units
-from pipeline.grasp_closing import (
+from pipeline.core.atomic import atomic_path
+from pipeline.core.errors import InputError, ParamsError, SchemaError
+from pipeline.physics.runner import PairAssets, RowResult, Unit, run_units
+from pipeline.physics.closing_targets import (
     closing_geometry,
     closing_signs,
     closing_targets,
     penetration_depth,
 )
-from pipeline.hand_folder import content_hash
-from pipeline.hand_model import load_hand
-from pipeline.hands_store import StoredHand, open_hands_store, read_hand
-from pipeline.kinematics import HandKinematics
-from pipeline.objects_store import StoredObject, open_objects_store, read_object
-from pipeline.params import option_or_param, param
-from pipeline.physics_assets import (
+from pipeline.hands.folder import content_hash
+from pipeline.hands.model import load_hand
+from pipeline.hands.store import StoredHand, open_hands_store, read_hand
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.objects.store import StoredObject, open_objects_store, read_object
+from pipeline.core.params import option_or_param, param
+from pipeline.physics.assets import (
     object_body_parts,
     physics_hand_urdf,
     write_parts_obj,
 )
-from pipeline.rotations import matrix_to_quaternion, quaternion_to_matrix
-from pipeline.stability import PUSH_ORDER, Protocol, simulator_name
+from pipeline.geometry.rotations import matrix_to_quaternion, quaternion_to_matrix
+from pipeline.physics.stability import PUSH_ORDER, Protocol, simulator_name
 from schemas.grasps import (
     FILTER_COLUMN_NAMES,
     N_PUSHES,
@@ -87,7 +87,7 @@ def load_protocol(params: dict[str, Any], root: Path) -> Protocol:
         return Protocol.from_dict(raw)
     except KeyError as e:
         raise ParamsError(f"unknown filter.protocol key(s) {e.args[0]}", path=root / "params.yaml",
-                          fix="use the keys of Protocol in pipeline/stability.py") from None
+                          fix="use the keys of Protocol in pipeline/physics/stability.py") from None
     except (TypeError, ValueError) as e:
         raise ParamsError(f"bad filter.protocol value ({e})", path=root / "params.yaml",
                           fix="give numbers for every filter.protocol key") from None

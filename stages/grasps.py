@@ -1,12 +1,12 @@
 """``somo-data import`` / ``export`` / ``grasps validate|stats``: CMap-era torch files in and out.
 
 Import reads a ``torch.save`` file of ``{'info': ..., 'metadata': [tuple, ...]}`` (GenDexGrasp
-CMapDataset, D(R,O) CMapDataset_filtered, MultiDex; ``pipeline/cmap_formats.py``) into one
+CMapDataset, D(R,O) CMapDataset_filtered, MultiDex; ``pipeline/grasps/cmap_formats.py``) into one
 grasps Parquet (``schemas/grasps.py``), a rejects Parquet that lists every row not imported and
 why, and — for 4-tuple sources — the contact maps in ``<out stem>.cmap.zarr``. Export writes the
 torch layout back; import → export → import is bit-identical in q for every layout.
 
-Files are read by :mod:`pipeline.torch_file` (as safe as ``torch.load(weights_only=True)``,
+Files are read by :mod:`pipeline.grasps.torch_file` (as safe as ``torch.load(weights_only=True)``,
 about 10× faster on 10⁵ small tensors).
 """
 
@@ -28,8 +28,8 @@ import torch
 import typer
 import zarr
 
-from pipeline.atomic import atomic_path
-from pipeline.cmap_formats import (
+from pipeline.core.atomic import atomic_path
+from pipeline.grasps.cmap_formats import (
     IMPORTER_REVISION,
     LAYOUTS,
     VARIANTS,
@@ -47,10 +47,10 @@ from pipeline.cmap_formats import (
     rotation_to_matrix,
     split_vectors,
 )
-from pipeline.errors import InputError, ParamsError
-from pipeline.hands_store import StoredHand, open_hands_store, read_hand
-from pipeline.params import option_or_param, param, resolve_path
-from pipeline.torch_file import (
+from pipeline.core.errors import InputError, ParamsError
+from pipeline.hands.store import StoredHand, open_hands_store, read_hand
+from pipeline.core.params import option_or_param, param, resolve_path
+from pipeline.grasps.torch_file import (
     REASON_LENGTH,
     REASON_LIMITS,
     REASON_MALFORMED,
@@ -63,7 +63,7 @@ from pipeline.torch_file import (
     to_plain,
     unpack_rows,
 )
-from pipeline.zarr_store import raw_chunk_writer
+from pipeline.store.zarr_groups import raw_chunk_writer
 from schemas.core import validate_group
 from schemas.grasps import (
     CMAP_STORE,
@@ -697,7 +697,7 @@ def export_file(path: Path, *, target: str | None, out: Path, hand_map: dict[str
     """Write a grasps file back as a torch file of ``target`` layout (default: the rows' own).
 
     q joints and translation are copied bit for bit; the root rotation reuses ``source_root``
-    where it is in the target form (see :func:`pipeline.cmap_formats.export_rotation`)."""
+    where it is in the target form (see :func:`pipeline.grasps.cmap_formats.export_rotation`)."""
     path = Path(path)
     table, meta = read_grasps(path)
     check_rows(table, meta, path=path, recompute_ids=False)

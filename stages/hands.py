@@ -10,12 +10,12 @@ import numpy as np
 import typer
 from tqdm import tqdm
 
-from pipeline.errors import HandFolderError, SomoError
-from pipeline.hand_folder import discover
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import HandRecord, compute_hand_record
-from pipeline.hands_store import write_hands
-from pipeline.params import option_or_param, resolve_path
+from pipeline.core.errors import HandFolderError, SomoError
+from pipeline.hands.folder import discover
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import HandRecord, compute_hand_record
+from pipeline.hands.store import write_hands
+from pipeline.core.params import option_or_param, resolve_path
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
@@ -149,7 +149,7 @@ def generate(preset: Annotated[str, typer.Argument(
              overwrite: Annotated[bool, typer.Option(help="replace an existing folder")] = False,
              ) -> None:
     """Write a procedural hand (URDF + STL meshes) — for default data and hand-design studies."""
-    from pipeline import hand_generator as hg
+    from pipeline.hands import generator as hg
     root, _ = context()
     try:
         spec = hg.preset(preset)

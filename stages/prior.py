@@ -23,13 +23,13 @@ import typer
 import zarr
 from tqdm import tqdm
 
-from pipeline.atomic import atomic_path
-from pipeline.errors import ParamsError, SchemaError
-from pipeline.hands_store import StoredHand, open_hands_store, read_hand
-from pipeline.kinematics import HandKinematics
-from pipeline.params import option_or_param, param, resolve_path
-from pipeline.prior import PriorConfig, sample_prior
-from pipeline.zarr_store import open_zarr_group, raw_chunk_writer
+from pipeline.core.atomic import atomic_path
+from pipeline.core.errors import ParamsError, SchemaError
+from pipeline.hands.store import StoredHand, open_hands_store, read_hand
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.core.params import option_or_param, param, resolve_path
+from pipeline.hands.prior import PriorConfig, sample_prior
+from pipeline.store.zarr_groups import open_zarr_group, raw_chunk_writer
 from schemas.core import validate_group
 from schemas.prior import PRIOR_STORE
 from stages.common import context, echo, pick_device, reports_errors, stderr_is_tty
@@ -37,7 +37,9 @@ from stages.common import context, echo, pick_device, reports_errors, stderr_is_
 
 def _code_hash() -> str:
     """Fingerprint of the code that computes a prior: a change to it invalidates every prior."""
-    from pipeline import kinematics, prior as prior_lib, rotations
+    from pipeline.hands import kinematics
+    from pipeline.hands import prior as prior_lib
+    from pipeline.geometry import rotations
     h = hashlib.sha256()
     for mod in (kinematics, prior_lib, rotations, sys.modules[__name__]):
         h.update(Path(mod.__file__).read_bytes())

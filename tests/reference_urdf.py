@@ -1,5 +1,5 @@
 """Test helper: the shipped cmap URDFs with their documented defects fixed by hand, for
-feeding reference libraries (pytorch-kinematics) independently of ``pipeline.urdf_model``."""
+feeding reference libraries (pytorch-kinematics) independently of ``pipeline.hands.urdf``."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from lxml import etree
 
 def original_urdf_fixed(path) -> bytes:
     """The shipped URDF with the documented defects fixed by hand (assets.md §2, fixes 1-3),
-    independently of pipeline.urdf_model: cut after the first ``</robot>``, drop shapes without
+    independently of pipeline.hands.urdf: cut after the first ``</robot>``, drop shapes without
     ``<geometry>``, drop the ezgripper's extra ``world`` root and its joint ``fixed``."""
     text = open(path, encoding="utf-8").read()
     end = text.index("</robot>") + len("</robot>")

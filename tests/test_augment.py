@@ -14,7 +14,7 @@ from cli_assertions import assert_one_error
 from stage_project import REPO, build_project, run
 from stage_project import assert_ok as _ok
 
-from pipeline.hand_generator import preset, remove_finger, write_hand
+from pipeline.hands.generator import preset, remove_finger, write_hand
 from schemas.grasps import ENERGY_COLUMN_NAMES, validate_grasps
 
 SHORT = """  synthesis:                   # test: a short schedule

@@ -17,7 +17,7 @@ import zarr
 from lxml import etree
 from typer.testing import CliRunner
 
-from pipeline.hands_store import open_hands_store
+from pipeline.hands.store import open_hands_store
 from stages.cli import app
 from cli_assertions import assert_one_error
 

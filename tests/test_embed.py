@@ -17,14 +17,14 @@ import torch
 import yaml
 from stage_project import REPO, assert_ok, build_project, run
 
-from pipeline.embedding import (
+from pipeline.shape.embedding import (
     link_tokens,
     object_tokens,
     partial_cloud,
     partial_directions,
 )
-from pipeline.encoder_checkpoint import load_encoder, save_checkpoint
-from pipeline.shape_encoder import ShapeVAE, preset
+from pipeline.shape.checkpoint import load_encoder, save_checkpoint
+from pipeline.shape.encoder import ShapeVAE, preset
 from stages.embed import read_hand_embedding, read_object_embedding
 
 

@@ -2,7 +2,7 @@
 and its link-embedding space must put fingertips of different real hands together.
 
 A short run of the real trainer on a small real corpus (pybullet_data meshes, generated hands and
-objects; ``pipeline/shape_corpus.py``). The untrained baseline is the fair one: the same decoder
+objects; ``pipeline/shape/corpus.py``). The untrained baseline is the fair one: the same decoder
 trained with the same budget on a frozen, randomly initialised encoder. The figures of the
 default (longer) run are in artifacts/encoder/encoder.json and ``python bench/encoder.py``.
 """
@@ -12,13 +12,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from pipeline.embedding import link_tokens
-from pipeline.embedding_eval import link_roles, tip_palm_separation
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import compute_hand_record
-from pipeline.shape_corpus import CorpusConfig, build_corpus, split_holdout
-from pipeline.shape_encoder import ShapeVAE, preset
-from pipeline.shape_pretraining import PretrainConfig, pretrain, reconstruction_metrics
+from pipeline.shape.embedding import link_tokens
+from pipeline.shape.evaluation import link_roles, tip_palm_separation
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
+from pipeline.shape.corpus import CorpusConfig, build_corpus, split_holdout
+from pipeline.shape.encoder import ShapeVAE, preset
+from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 
 HANDS = ["allegro", "barrett", "shadow", "cmap_allegro", "cmap_barrett", "cmap_ezgripper",
          "cmap_robotiq_3finger", "cmap_shadowhand"]

@@ -1,4 +1,4 @@
-"""The stability filter (``somo-data filter``, pipeline/stability.py) on real inputs: the
+"""The stability filter (``somo-data filter``, pipeline/physics/stability.py) on real inputs: the
 generated parallel-jaw gripper and a 4 cm box made by the objects stage, real pybullet.
 
 Physics sanity (the issue's acceptance): closed on the box between its pads → stable; the same
@@ -29,25 +29,25 @@ from cli_assertions import assert_one_error
 from stage_project import REPO, build_project, run
 from stage_project import assert_ok as _ok
 
-from pipeline.grasp_closing import closing_geometry, closing_signs, closing_targets
-from pipeline.grasp_table import grasp_table, hand_meta
-from pipeline.hand_generator import change_phalanges, preset, remove_finger, write_hand
-from pipeline.hand_model import load_hand
-from pipeline.hands_store import read_hand
-from pipeline.kinematics import HandKinematics
-from pipeline.objects_store import read_object
-from pipeline.physics_assets import (
+from pipeline.physics.closing_targets import closing_geometry, closing_signs, closing_targets
+from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.hands.generator import change_phalanges, preset, remove_finger, write_hand
+from pipeline.hands.model import load_hand
+from pipeline.hands.store import read_hand
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.objects.store import read_object
+from pipeline.physics.assets import (
     object_body_parts,
     physics_hand_urdf,
     write_parts_obj,
 )
-from pipeline.stability import Protocol, StabilityWorld
+from pipeline.physics.stability import Protocol, StabilityWorld
 from schemas.grasps import FILTER_COLUMN_NAMES, write_grasps
 
 SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
 JAW = "gen_parallel_jaw"
 BOX = "somo+box_4cm"
-# jaw geometry (pipeline/hand_generator.py parallel_jaw preset): the pads' inner faces are at
+# jaw geometry (pipeline/hands/generator.py parallel_jaw preset): the pads' inner faces are at
 # x = ±(0.04 − q) in the palm frame, centred at z = 0.095; the 4 cm box is centred at
 # (0, 0, 0.02) in its own frame, so root_t = (0, 0, −0.075) puts it between the pads and
 # q = 0.02 makes them touch its faces.
@@ -413,7 +413,7 @@ def _free_motion(files: list[Path], joint_names: tuple[str, ...], q0: np.ndarray
     control from ``q0`` to ``target``, the hand loaded as the bodies ``files``, no object."""
     import pybullet as p
 
-    from pipeline.stability import stdout_to_stderr
+    from pipeline.physics.stability import stdout_to_stderr
     with stdout_to_stderr():
         cid = p.connect(p.DIRECT)
     try:

@@ -1,4 +1,4 @@
-"""CMap-era grasp import / export (``stages/grasps.py``, ``pipeline/cmap_formats.py``,
+"""CMap-era grasp import / export (``stages/grasps.py``, ``pipeline/grasps/cmap_formats.py``,
 ``schemas/grasps.py``) through a local typer app built from the stage functions.
 
 Fixtures are tiny ``{'info', 'metadata'}`` torch files written here in each of the three layouts
@@ -31,15 +31,15 @@ import yaml
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from pipeline import cmap_formats as cf
-from pipeline import rotations as rt
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import compute_hand_record
-from pipeline.hands_store import read_hand, write_hands
-from pipeline.kinematics import HandKinematics
+from pipeline.grasps import cmap_formats as cf
+from pipeline.geometry import rotations as rt
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
+from pipeline.hands.store import read_hand, write_hands
+from pipeline.hands.kinematics import HandKinematics
 from schemas.grasps import META_KEY, read_grasps, read_rejects
 from stages import grasps as stage
-from pipeline.zarr_store import raw_chunk_writer
+from pipeline.store.zarr_groups import raw_chunk_writer
 from cli_assertions import assert_one_error as _assert_one_error
 from reference_urdf import original_urdf_fixed
 

@@ -1,4 +1,4 @@
-"""Grasp synthesis library (pipeline/contact_candidates.py, grasp_energy.py, grasp_synthesis.py)
+"""Grasp synthesis library (pipeline/synthesis/contact_candidates.py, grasp_energy.py, grasp_synthesis.py)
 on real inputs: hands built by the hands stage's code from the default and a generated
 (never seen) hand folder, objects built by the objects stage's code from the procedural box.
 
@@ -18,22 +18,22 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline import hand_generator as hg
-from pipeline.contact_candidates import hand_geometry
-from pipeline.errors import InputError
-from pipeline.grasp_energy import (alignment, coarse_sdf, force_closure, grasp_terms,
+from pipeline.hands import generator as hg
+from pipeline.synthesis.contact_candidates import hand_geometry
+from pipeline.core.errors import InputError
+from pipeline.synthesis.energy import (alignment, coarse_sdf, force_closure, grasp_terms,
                                    joint_limits, link_points, penetration, row_penetration,
                                    sdf_normals, self_penetration)
-from pipeline.grasp_synthesis import (SynthesisConfig, augment_from_seeds, stored_object_target,
+from pipeline.synthesis.optimize import (SynthesisConfig, augment_from_seeds, stored_object_target,
                                       synthesize)
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import compute_hand_record
-from pipeline.hands_store import read_hand, write_hands
-from pipeline.kinematics import HandKinematics
-from pipeline.object_folder import read_object as read_object_folder
-from pipeline.object_generator import default_objects, write_object
-from pipeline.object_record import compute_object_record
-from pipeline.objects_store import read_object, write_objects
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
+from pipeline.hands.store import read_hand, write_hands
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.objects.folder import read_object as read_object_folder
+from pipeline.objects.generator import default_objects, write_object
+from pipeline.objects.record import compute_object_record
+from pipeline.objects.store import read_object, write_objects
 
 ROOT = Path(__file__).resolve().parents[1]
 BOX = "somo+box_8cm"               # 8 cm cube standing on z = 0: centre (0, 0, 0.04)

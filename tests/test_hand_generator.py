@@ -1,4 +1,4 @@
-"""Tests for pipeline.hand_generator, checked with independent libraries
+"""Tests for pipeline.hands.generator, checked with independent libraries
 (yourdfpy, pybullet, trimesh, lxml, scipy)."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from lxml import etree
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from pipeline.hand_generator import (
+from pipeline.hands.generator import (
     PRESETS,
     FingerSpec,
     HandSpec,

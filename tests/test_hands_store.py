@@ -10,13 +10,13 @@ import pytest
 import torch
 import zarr
 
-from pipeline.errors import InputError, SchemaError
-from pipeline.hand_generator import preset, write_hand
-from pipeline.hand_model import load_hand, palm_link
-from pipeline.hand_record import compute_hand_record
-from pipeline.hands_store import open_hands_store, read_hand, write_hands
-from pipeline.joint_order import reorder
-from pipeline.kinematics import HandKinematics
+from pipeline.core.errors import InputError, SchemaError
+from pipeline.hands.generator import preset, write_hand
+from pipeline.hands.model import load_hand, palm_link
+from pipeline.hands.record import compute_hand_record
+from pipeline.hands.store import open_hands_store, read_hand, write_hands
+from pipeline.hands.joint_order import reorder
+from pipeline.hands.kinematics import HandKinematics
 from schemas.core import validate_group
 from schemas.hands import HAND_GROUP
 

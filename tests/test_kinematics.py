@@ -1,4 +1,4 @@
-"""Tests for pipeline.kinematics, pipeline.rotations and pipeline.prior on the real hands of
+"""Tests for pipeline.hands.kinematics, pipeline.geometry.rotations and pipeline.hands.prior on the real hands of
 ``../shared/assets/hands``, checked against independent libraries (yourdfpy, pybullet,
 pytorch_kinematics on the original URDF, scipy). Seeded, no mocks."""
 
@@ -17,12 +17,12 @@ from lxml import etree
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
-from pipeline import rotations as rt
-from pipeline.hand_model import HandModel, load_hand
-from pipeline.kinematics import HandKinematics
-from pipeline.mesh_paths import MeshResolver
-from pipeline.prior import PriorConfig, sample_prior, sample_root_rotations
-from pipeline.urdf_model import to_urdf_string
+from pipeline.geometry import rotations as rt
+from pipeline.hands.model import HandModel, load_hand
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.prior import PriorConfig, sample_prior, sample_root_rotations
+from pipeline.hands.urdf import to_urdf_string
 from reference_urdf import original_urdf_fixed
 
 HANDS = ["cmap_allegro", "cmap_barrett", "cmap_ezgripper", "cmap_robotiq_3finger",

@@ -1,4 +1,4 @@
-"""Tests for pipeline.shape_corpus: SDF labels against analytic SDFs, the sign on an open mesh,
+"""Tests for pipeline.shape.corpus: SDF labels against analytic SDFs, the sign on an open mesh,
 determinism, the disk cache, a small real corpus and the hold-out split."""
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.errors import InputError
-from pipeline.hand_generator import validate_spec
-from pipeline.object_generator import default_objects
-from pipeline.shape_corpus import (
+from pipeline.core.errors import InputError
+from pipeline.hands.generator import validate_spec
+from pipeline.objects.generator import default_objects
+from pipeline.shape.corpus import (
     NEAR_DUPLICATE_TOL,
     PYBULLET_LINKS,
     PYBULLET_OBJECTS,

@@ -17,15 +17,15 @@ import torch
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
-from pipeline.encoder_checkpoint import (
+from pipeline.shape.checkpoint import (
     config_to_triposg,
     load_encoder,
     load_vae,
     read_encoder_tensors,
     save_checkpoint,
 )
-from pipeline.errors import InputError
-from pipeline.shape_encoder import (
+from pipeline.core.errors import InputError
+from pipeline.shape.encoder import (
     PRESETS,
     Attention,
     FrequencyEmbedding,
@@ -296,7 +296,7 @@ def test_project_checkpoint_round_trip_keeps_the_decoder(tmp_path):
 
 def test_a_short_overfit_on_one_shape_cuts_the_sdf_loss_twofold():
     """One sphere of radius 0.6: 300 steps of the real trainer."""
-    from pipeline.shape_pretraining import PretrainConfig, pretrain
+    from pipeline.shape.pretraining import PretrainConfig, pretrain
 
     rng = np.random.default_rng(0)
     n = rng.normal(size=(4096, 3))

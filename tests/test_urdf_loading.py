@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.errors import HandFolderError, MeshNotFoundError, SomoError, URDFError
-from pipeline.hand_folder import content_hash
-from pipeline.hand_model import load_hand
-from pipeline.hand_record import compute_hand_record
-from pipeline.link_geometry import MeshCache, link_mesh
-from pipeline.mesh_paths import MeshResolver
-from pipeline.urdf_model import origin_matrix, parse_urdf
+from pipeline.core.errors import HandFolderError, MeshNotFoundError, SomoError, URDFError
+from pipeline.hands.folder import content_hash
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
+from pipeline.hands.links import MeshCache, link_mesh
+from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.urdf import origin_matrix, parse_urdf
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 HANDS = SHARED / "assets" / "hands"

@@ -1,0 +1,1 @@
+"""Pure geometry over arrays: rotations, farthest-point sampling, winding numbers."""

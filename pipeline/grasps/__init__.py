@@ -1,0 +1,1 @@
+"""Grasp files: the grasps store (Parquet), CMap-era import/export, grasp tables."""

@@ -1,0 +1,1 @@
+"""A robot hand from its URDF: parsing, meshes, links, kinematics, closing directions, prior, hands store."""

@@ -1,0 +1,1 @@
+"""Objects: folders, meshes, surface samples, SDF grids, convex decomposition, objects store."""

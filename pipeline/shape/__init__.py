@@ -1,0 +1,1 @@
+"""The frozen shape encoder (TripoSG VAE architecture): model, checkpoints, corpus, pretraining, embeddings."""

@@ -1,0 +1,1 @@
+"""The SOMO model: training examples, denoiser, diffusion schedule, guidance, trainer, sampler."""

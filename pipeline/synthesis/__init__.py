@@ -1,0 +1,1 @@
+"""Grasp synthesis: contact candidates, the DFC-family energy, the optimiser, (hand, object) pair runs."""
