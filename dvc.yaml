@@ -1,5 +1,9 @@
 # somo-data pipeline. `dvc repro` runs every stage whose inputs changed.
-# Stages read parameters from params.yaml; each lists only the keys it reads.
+# Stages read parameters from params.yaml; each lists only the keys it reads. Code deps are the
+# packages a stage's module imports (folders: a new or changed module in them reruns the stage),
+# so they cannot go stale; tests/test_dvc_deps.py checks every stage's import closure against
+# them. The encoder stage lists files instead: retraining it for an unrelated edit in
+# pipeline/hands costs ~9 minutes.
 #
 # Hands are not a foreach/matrix list on purpose: DVC expands foreach from a list written in
 # dvc.yaml/params.yaml, so a hand folder dropped into data/hands/ would need an edit before it
@@ -10,18 +14,13 @@ stages:
     cmd: somo-data hands build
     deps:
       - data/hands
-      - pipeline/urdf_model.py
-      - pipeline/mesh_paths.py
-      - pipeline/hand_folder.py
-      - pipeline/hand_model.py
-      - pipeline/link_geometry.py
-      - pipeline/closing.py
-      - pipeline/kinematics.py
-      - pipeline/hand_record.py
-      - pipeline/hands_store.py
-      - pipeline/zarr_store.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/hands
+      - pipeline/store
+      - schemas
+      - stages/common.py
       - stages/hands.py
-      - schemas/hands.py
     params:
       - seed
       - hands.dir
@@ -36,15 +35,13 @@ stages:
     cmd: somo-data objects build
     deps:
       - data/objects
-      - pipeline/object_folder.py
-      - pipeline/object_geometry.py
-      - pipeline/object_sdf.py
-      - pipeline/convex_decomposition.py
-      - pipeline/object_record.py
-      - pipeline/objects_store.py
-      - pipeline/zarr_store.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/objects
+      - pipeline/store
+      - schemas
+      - stages/common.py
       - stages/objects.py
-      - schemas/objects.py
     params:
       - seed
       - objects
@@ -61,11 +58,14 @@ stages:
         - ${item.source}
         - ${item.split}
         - artifacts/hands.zarr
-        - pipeline/cmap_formats.py
-        - pipeline/torch_file.py
-        - pipeline/rotations.py
+        - pipeline/core
+        - pipeline/geometry
+        - pipeline/grasps
+        - pipeline/hands
+        - pipeline/store
+        - schemas
+        - stages/common.py
         - stages/grasps.py
-        - schemas/grasps.py
       params:
         - grasps.tolerance
         - grasps.hand_map
@@ -77,11 +77,13 @@ stages:
     cmd: somo-data prior
     deps:
       - artifacts/hands.zarr
-      - pipeline/kinematics.py
-      - pipeline/prior.py
-      - pipeline/rotations.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/hands
+      - pipeline/store
+      - schemas
+      - stages/common.py
       - stages/prior.py
-      - schemas/prior.py
     params:
       - seed
       - hands.store
@@ -97,14 +99,16 @@ stages:
     deps:
       - artifacts/hands.zarr
       - artifacts/objects.zarr
-      - pipeline/contact_candidates.py
-      - pipeline/grasp_energy.py
-      - pipeline/grasp_synthesis.py
-      - pipeline/grasp_table.py
-      - pipeline/kinematics.py
-      - pipeline/object_sdf.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/store
+      - pipeline/synthesis
+      - schemas
+      - stages/common.py
       - stages/augment.py
-      - schemas/grasps.py
     params:
       - seed
       - hands.store
@@ -123,13 +127,16 @@ stages:
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - data/hands
-      - pipeline/physics_assets.py
-      - pipeline/physics_bodies.py
-      - pipeline/grasp_closing.py
-      - pipeline/stability.py
-      - pipeline/filter_runner.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/physics
+      - pipeline/store
+      - schemas
+      - stages/common.py
       - stages/filter.py
-      - schemas/grasps.py
     params:
       - hands.store
       - hands.dir
@@ -143,27 +150,39 @@ stages:
     outs:
       - artifacts/filter/grasps.parquet
 
-  # The frozen shape encoder. Its corpus (pipeline/shape_corpus.py) comes from pybullet_data and
+  # The frozen shape encoder. Its corpus (pipeline/shape/corpus.py) comes from pybullet_data and
   # the project's generators only, never from data/hands: adding a hand does not retrain it.
   encoder:
     cmd: somo-data encoder pretrain
     deps:
-      - pipeline/shape_corpus.py
-      - pipeline/shape_encoder.py
-      - pipeline/shape_frames.py
-      - pipeline/shape_pretraining.py
-      - pipeline/encoder_checkpoint.py
-      - pipeline/hand_generator.py
-      - pipeline/object_generator.py
-      - pipeline/link_geometry.py
+      - pipeline/core/atomic.py
+      - pipeline/core/devices.py
+      - pipeline/core/errors.py
+      - pipeline/core/params.py
+      - pipeline/core/seeding.py
+      - pipeline/geometry/winding.py
+      - pipeline/hands/folder.py
+      - pipeline/hands/generator.py
+      - pipeline/hands/kinematics.py
+      - pipeline/hands/links.py
+      - pipeline/hands/mesh_paths.py
+      - pipeline/hands/model.py
+      - pipeline/hands/urdf.py
+      - pipeline/objects/generator.py
+      - pipeline/shape/checkpoint.py
+      - pipeline/shape/corpus.py
+      - pipeline/shape/embedding.py
+      - pipeline/shape/encoder.py
+      - pipeline/shape/frames.py
+      - pipeline/shape/pretraining.py
+      - stages/common.py
       - stages/encoder.py
     params:
       - seed
       - encoder
     outs:
       - artifacts/encoder/encoder.safetensors
-      - artifacts/encoder/encoder.json:
-          cache: false
+      - artifacts/encoder/encoder.json
 
   # One store per hand / object, keyed by (inputs, encoder digest, parameters): a rerun after a
   # new hand embeds only that hand (the folder persists between runs).
@@ -173,12 +192,15 @@ stages:
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - ${embed.checkpoint}
-      - pipeline/embedding.py
-      - pipeline/shape_encoder.py
-      - pipeline/shape_frames.py
-      - pipeline/encoder_checkpoint.py
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/shape
+      - pipeline/store
+      - schemas
+      - stages/common.py
       - stages/embed.py
-      - schemas/embeddings.py
     params:
       - seed
       - hands.store

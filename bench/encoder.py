@@ -28,12 +28,12 @@ import numpy as np
 import torch
 import yaml
 
-from pipeline.shape.embedding import link_tokens, object_tokens
-from pipeline.shape.evaluation import link_roles, tip_palm_separation
-from pipeline.shape.checkpoint import load_encoder, load_vae
 from pipeline.hands.model import load_hand
 from pipeline.hands.record import compute_hand_record
+from pipeline.shape.checkpoint import load_encoder, load_vae
+from pipeline.shape.embedding import link_tokens, object_tokens
 from pipeline.shape.encoder import PRESETS, ShapeVAE
+from pipeline.shape.evaluation import link_roles, tip_palm_separation
 from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 
 SHARED_HANDS = ROOT.parent / "shared" / "assets" / "hands"

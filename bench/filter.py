@@ -35,12 +35,12 @@ def grasp_set(proj: Path, hand: str, n_per_object: int) -> Path:
     import numpy as np
     import pyarrow as pa
 
-    from pipeline.synthesis.optimize import SynthesisConfig, synthesize
+    from pipeline.grasps.store import write_grasps
     from pipeline.grasps.table import grasp_table, hand_meta
-    from pipeline.hands.store import read_hand
     from pipeline.hands.kinematics import HandKinematics
+    from pipeline.hands.store import read_hand
     from pipeline.objects.store import open_objects_store, read_object
-    from schemas.grasps import write_grasps
+    from pipeline.synthesis.optimize import SynthesisConfig, synthesize
 
     out = proj / f"grasps_{hand}_{n_per_object}.parquet"
     if out.is_file():
@@ -78,30 +78,28 @@ def one_process_rate(proj: Path, grasps: Path) -> float:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipeline.hands.model import load_hand
-    from pipeline.hands.store import read_hand
-    from pipeline.objects.store import read_object
-    from pipeline.physics.assets import object_body_parts, physics_hand_urdf, write_parts_obj
+    from pipeline.grasps.table import pose_matrices, q_matrix
+    from pipeline.physics.closing_targets import grasp_targets, hand_closer
+    from pipeline.physics.pair_assets import PhysicsAssets
     from pipeline.physics.stability import Protocol, StabilityWorld
-    from stages.filter import _closer, _targets, hand_folder, pose_matrices, q_matrix
 
     table = pq.read_table(grasps)
     hand = table.column("hand")[0].as_py()
-    stores, cache = proj / "artifacts", proj / ".cache" / "physics"
-    sh = read_hand(stores / "hands.zarr", hand)
-    folder = hand_folder(sh, proj / "data" / "hands", proj, stores / "hands.zarr")
-    ph = physics_hand_urdf(load_hand(folder, hand), cache)
-    closer, T = _closer(sh), pose_matrices(table)
+    stores = proj / "artifacts"
+    assets = PhysicsAssets(stores / "hands.zarr", stores / "objects.zarr", proj / "data" / "hands",
+                           proj, proj / ".cache" / "physics")
+    sh = assets.hand(hand)
+    closer, T = hand_closer(sh), pose_matrices(table)
     objs = table.column("object").to_numpy(zero_copy_only=False)
     proto, n, busy = Protocol(), 0, 0.0
     for oid in sorted(set(objs.tolist())):
         idx = np.flatnonzero(objs == oid)
-        so = read_object(stores / "objects.zarr", oid)
-        body = object_body_parts(so.arrays["hull_vertices"][...], so.arrays["hull_faces"][...],
-                                 so.arrays["hull_offsets"][...], float(so.attrs["density"]))
-        _, _, outer, inner = _targets(closer, sh, so, q_matrix(table.take(pa.array(idx))),
-                                      T[idx], proto)
-        world = StabilityWorld(proto, ph, body, write_parts_obj(body, cache))
+        _, _, outer, inner = grasp_targets(
+            closer, sh, assets.object(oid), q_matrix(table.take(pa.array(idx))), T[idx],
+            min_cos=proto.closing_min_cos, open_fraction=proto.open_fraction,
+            squeeze_fraction=proto.squeeze_fraction)
+        pair = assets.pair(hand, oid)
+        world = StabilityWorld(proto, pair.hand, pair.object_body, pair.object_file)
         for i in range(len(idx)):
             t = time.perf_counter()
             world.test(outer[i], inner[i], np.linalg.inv(T[idx[i]]))

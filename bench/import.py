@@ -6,7 +6,7 @@
 HAND_DIR defaults to ../shared/assets/hands/cmap_allegro. For each layout a child process writes
 the file (joint values inside the hand's limits, random root rotations, 58 objects; for
 ``cmap`` a 2048-point contact map per row, 1.6 GB), then a fresh child imports it with
-``stages.grasps.import_file``. Printed per layout: file size, import seconds (wall, inside the
+``pipeline.grasps.cmap_import.import_file``. Printed per layout: file size, import seconds (wall, inside the
 child) and the child's peak resident memory (``ru_maxrss`` from ``os.wait4``: tracemalloc does
 not see torch/numpy buffers), next to the peak of a child that only imports the modules.
 ``--torch-load`` also times plain ``torch.load(weights_only=True)`` of each file (what the
@@ -87,7 +87,7 @@ def generate(variant: str, path: Path, n: int, store: Path, hand: str) -> None:
 
 
 def run_import(path: Path, store: Path, hand: str, project: Path) -> None:
-    from stages.grasps import import_file
+    from pipeline.grasps.cmap_import import import_file
 
     t0 = time.perf_counter()
     rep = import_file(path, hands_store=store, hand_map={ROBOT: hand}, forced=None,
@@ -107,7 +107,7 @@ def run_torch_load(path: Path) -> None:
 
 
 def run_baseline() -> None:
-    import stages.grasps  # noqa: F401  (the modules an import loads)
+    import pipeline.grasps.cmap_import  # noqa: F401  (the modules an import loads)
     print(json.dumps({"seconds": 0.0}))
 
 

@@ -20,12 +20,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.hands.kinematics import HandKinematics  # noqa: E402
 from pipeline.hands.model import load_hand  # noqa: E402
+from pipeline.hands.prior import PriorConfig, sample_joints  # noqa: E402
 from pipeline.hands.record import compute_hand_record  # noqa: E402
 from pipeline.hands.store import read_hand, write_hands  # noqa: E402
-from pipeline.hands.kinematics import HandKinematics  # noqa: E402
-from pipeline.hands.prior import PriorConfig, sample_joints  # noqa: E402
-from stages.prior import write_prior  # noqa: E402
+from pipeline.hands.prior_store import write_prior  # noqa: E402
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""What every stage command shares: error reporting, project root, params, device choice."""
+"""What every stage command shares: error reporting, the project root and params, output."""
 
 from __future__ import annotations
 
@@ -8,10 +8,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-import torch
 import typer
 
-from pipeline.core.errors import ParamsError, SomoError
+from pipeline.core.errors import SomoError
 from pipeline.core.params import load_params, project_root
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -47,27 +46,6 @@ def user_path(value: Path, root: Path) -> Path:
     return Path.cwd() / value
 
 
-def pick_device(name: str) -> torch.device:
-    """``auto`` → CUDA when present, else CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ParamsError("device 'cuda' requested but no CUDA device is available",
-                          fix="use --device cpu or auto")
-    if name not in ("cpu", "cuda"):
-        raise ParamsError(f"unknown device {name!r}", fix="use auto, cpu or cuda")
-    return torch.device(name)
-
-
-def package_version(what: str) -> str:
-    """``somo-data <installed version> <what>``: who wrote a row (provenance columns)."""
-    from importlib import metadata
-
-    try:
-        v = metadata.version("somo-data")
-    except metadata.PackageNotFoundError:
-        v = "unknown"
-    return f"somo-data {v} {what}"
 
 
 def echo(msg: str) -> None:
@@ -81,20 +59,3 @@ def warn(msg: str) -> None:
 def stderr_is_tty() -> bool:
     return sys.stderr.isatty()
 
-
-def require_in_stores(hands: list[str] | None, hand_names: list[str], hands_store: Path,
-                      objects: list[str] | None = None, object_ids: list[str] | None = None,
-                      objects_store: Path | None = None) -> None:
-    """Every ``--hand`` / ``--object`` a user chose must be in its store (else SchemaError)."""
-    from pipeline.core.errors import SchemaError
-
-    for h in hands or []:
-        if h not in hand_names:
-            raise SchemaError(f"hand {h!r} is not in the hands store (it has {hand_names})",
-                              path=hands_store, fix="add its folder to data/hands/ and run "
-                                                    "`somo-data hands build`")
-    for o in objects or []:
-        if o not in (object_ids or []):
-            raise SchemaError(f"object {o!r} is not in the objects store", path=objects_store,
-                              fix="add its folder to data/objects/ and run "
-                                  "`somo-data objects build`")

@@ -26,15 +26,15 @@ import typer
 from tqdm import tqdm
 
 from pipeline.core.atomic import atomic_path
-from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
 from pipeline.core.errors import ParamsError
-from pipeline.core.params import param, resolve_path
+from pipeline.core.params import config_from_params, param, resolve_path
+from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
 from pipeline.shape.encoder import PRESETS, ShapeVAE, count_parameters, preset
 from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
+from pipeline.core.devices import pick_device
 from stages.common import (
     context,
     echo,
-    pick_device,
     reports_errors,
     stderr_is_tty,
     user_path,
@@ -54,15 +54,6 @@ def encoder_config_from_params(params: dict, root: Path):
         raise ParamsError(f"bad encoder configuration: {e}", path=root / "params.yaml",
                           fix=f"encoder.preset is one of {', '.join(PRESETS)}; overrides are "
                               "EncoderConfig fields") from None
-
-
-def _dataclass_from_params(cls, params: dict, key: str, root: Path):
-    try:
-        return cls.from_dict(param(params, key, dict, root=root)) if hasattr(cls, "from_dict") \
-            else cls(**param(params, key, dict, root=root))
-    except (TypeError, ValueError) as e:
-        raise ParamsError(f"bad {key}: {e}", path=root / "params.yaml",
-                          fix=f"use the fields of {cls.__name__}") from None
 
 
 @app.command("pretrain")
@@ -87,16 +78,12 @@ def pretrain_cmd(
     ckpt = resolve_path(out, params, "encoder.checkpoint", root)
     report = ckpt.with_suffix(".json")
     enc_cfg = encoder_config_from_params(params, root)
-    pcfg_d = dict(param(params, "encoder.pretrain", dict, root=root))
-    if steps is not None:
-        pcfg_d["steps"] = steps
-    pcfg_d.setdefault("seed", param(params, "seed", int, root=root))
-    try:
-        pcfg = PretrainConfig.from_dict(pcfg_d)
-    except (TypeError, ValueError) as e:
-        raise ParamsError(f"bad encoder.pretrain: {e}", path=root / "params.yaml",
-                          fix="use the fields of PretrainConfig") from None
-    ccfg = _dataclass_from_params(CorpusConfig, params, "encoder.corpus", root)
+    over: dict = {} if steps is None else {"steps": steps}
+    if "seed" not in param(params, "encoder.pretrain", dict, root=root):
+        over["seed"] = param(params, "seed", int, root=root)
+    pcfg = config_from_params(PretrainConfig, params, "encoder.pretrain", root=root,
+                              overrides=over)
+    ccfg = config_from_params(CorpusConfig, params, "encoder.corpus", root=root)
     holdout = param(params, "encoder.holdout", float, root=root)
     cache = param(params, "encoder.cache", Path, root=root)
     dev = pick_device(device or param(params, "encoder.device", str, root=root))

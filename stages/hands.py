@@ -11,11 +11,11 @@ import typer
 from tqdm import tqdm
 
 from pipeline.core.errors import HandFolderError, SomoError
+from pipeline.core.params import option_or_param, resolve_path
 from pipeline.hands.folder import discover
 from pipeline.hands.model import load_hand
 from pipeline.hands.record import HandRecord, compute_hand_record
 from pipeline.hands.store import write_hands
-from pipeline.core.params import option_or_param, resolve_path
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "

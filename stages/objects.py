@@ -9,13 +9,13 @@ from typing import Annotated, Optional
 import typer
 from tqdm import tqdm
 
-from pipeline.objects.decomposition import METHODS, DecompositionParams
 from pipeline.core.errors import InputError, ParamsError
+from pipeline.core.params import option_or_param, param, resolve_path
+from pipeline.objects.decomposition import METHODS, DecompositionParams
 from pipeline.objects.folder import discover_objects
 from pipeline.objects.generator import default_objects, write_object
 from pipeline.objects.record import compute_object_record
 from pipeline.objects.store import write_objects
-from pipeline.core.params import option_or_param, param, resolve_path
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Objects: build the objects store, generate the "

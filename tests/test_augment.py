@@ -14,8 +14,9 @@ from cli_assertions import assert_one_error
 from stage_project import REPO, build_project, run
 from stage_project import assert_ok as _ok
 
+from pipeline.grasps.store import validate_grasps
 from pipeline.hands.generator import preset, remove_finger, write_hand
-from schemas.grasps import ENERGY_COLUMN_NAMES, validate_grasps
+from schemas.grasps import ENERGY_COLUMN_NAMES
 
 SHORT = """  synthesis:                   # test: a short schedule
     batch_size: 16

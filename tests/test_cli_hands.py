@@ -14,12 +14,12 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 import zarr
+from cli_assertions import assert_one_error
 from lxml import etree
 from typer.testing import CliRunner
 
 from pipeline.hands.store import open_hands_store
 from stages.cli import app
-from cli_assertions import assert_one_error
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

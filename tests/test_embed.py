@@ -17,15 +17,15 @@ import torch
 import yaml
 from stage_project import REPO, assert_ok, build_project, run
 
+from pipeline.shape.checkpoint import load_encoder, save_checkpoint
 from pipeline.shape.embedding import (
     link_tokens,
     object_tokens,
     partial_cloud,
     partial_directions,
 )
-from pipeline.shape.checkpoint import load_encoder, save_checkpoint
 from pipeline.shape.encoder import ShapeVAE, preset
-from stages.embed import read_hand_embedding, read_object_embedding
+from pipeline.shape.embedding_store import read_hand_embedding, read_object_embedding
 
 
 def _write_encoder(path: Path, seed: int) -> str:

@@ -29,20 +29,25 @@ from cli_assertions import assert_one_error
 from stage_project import REPO, build_project, run
 from stage_project import assert_ok as _ok
 
-from pipeline.physics.closing_targets import closing_geometry, closing_signs, closing_targets
+from pipeline.grasps.store import write_grasps
 from pipeline.grasps.table import grasp_table, hand_meta
 from pipeline.hands.generator import change_phalanges, preset, remove_finger, write_hand
+from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
 from pipeline.hands.store import read_hand
-from pipeline.hands.kinematics import HandKinematics
 from pipeline.objects.store import read_object
 from pipeline.physics.assets import (
     object_body_parts,
     physics_hand_urdf,
     write_parts_obj,
 )
+from pipeline.physics.closing_targets import (
+    closing_geometry,
+    closing_signs,
+    closing_targets,
+)
 from pipeline.physics.stability import Protocol, StabilityWorld
-from schemas.grasps import FILTER_COLUMN_NAMES, write_grasps
+from schemas.grasps import FILTER_COLUMN_NAMES
 
 SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
 JAW = "gen_parallel_jaw"

@@ -28,20 +28,23 @@ import pytorch_kinematics as pk
 import torch
 import typer
 import yaml
+from cli_assertions import assert_one_error as _assert_one_error
+from reference_urdf import original_urdf_fixed
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from pipeline.grasps import cmap_formats as cf
 from pipeline.geometry import rotations as rt
+from pipeline.grasps import cmap_formats as cf
+from pipeline.grasps.store import read_grasps, read_rejects
+from pipeline.grasps import cmap_import
+from pipeline.grasps.torch_file import TorchFile
+from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
 from pipeline.hands.record import compute_hand_record
 from pipeline.hands.store import read_hand, write_hands
-from pipeline.hands.kinematics import HandKinematics
-from schemas.grasps import META_KEY, read_grasps, read_rejects
-from stages import grasps as stage
 from pipeline.store.zarr_groups import raw_chunk_writer
-from cli_assertions import assert_one_error as _assert_one_error
-from reference_urdf import original_urdf_fixed
+from schemas.grasps import META_KEY
+from stages import grasps as stage
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
@@ -388,7 +391,7 @@ def test_export_to_another_layout_converts_through_matrices(real, tmp_path):
 def test_contact_maps_go_to_the_sidecar_and_come_back(real, tmp_path, monkeypatch):
     # chunks of 4 maps: whole chunks take the direct store path, the tail the zarr one, and the
     # rejected map shifts every later row
-    monkeypatch.setattr(stage, "CMAP_CHUNK", 4)
+    monkeypatch.setattr(cmap_import, "CMAP_CHUNK", 4)
     rows, truth = make_rows(real, "cmap", seed=30, hands=["cmap_allegro", "cmap_barrett"])
     rows[3] = (torch.full((P, 1), float("nan")),) + rows[3][1:]
     src = save_pt(tmp_path / "src.pt", rows)
@@ -562,7 +565,7 @@ def test_fast_reader_and_torch_load_fallback_agree(gen, tmp_path):
     rows = [(block[i], OBJECTS[i % 2], hand) for i in range(5)]
     save_pt(tmp_path / "zip.pt", rows)
     save_pt(tmp_path / "legacy.pt", rows, _use_new_zipfile_serialization=False)
-    tf_fast, tf_slow = stage.TorchFile(tmp_path / "zip.pt"), stage.TorchFile(tmp_path /
+    tf_fast, tf_slow = TorchFile(tmp_path / "zip.pt"), TorchFile(tmp_path /
                                                                              "legacy.pt")
     assert tf_fast.fast and not tf_slow.fast
     for tf in (tf_fast, tf_slow):
@@ -588,7 +591,7 @@ def test_fast_reader_and_torch_load_fallback_agree(gen, tmp_path):
 def test_zip_index_matches_the_zip_reader(gen, tmp_path):
     rows = [(torch.rand(7 + i % 3), "o", "r") for i in range(300)]
     path = save_pt(tmp_path / "many.pt", rows)
-    tf = stage.TorchFile(path)
+    tf = TorchFile(path)
     z = tf._zip
     assert z, "the central directory of a torch.save file parses"
     reader = torch._C.PyTorchFileReader(str(path))
@@ -695,26 +698,26 @@ def test_rotation_kernels_match_pipeline_rotations():
     rng = np.random.default_rng(80)
     e = rng.uniform(-2 * np.pi, 2 * np.pi, size=(500, 3))
     e[:5, 1] = np.pi / 2
-    R = cf.euler_xyz_to_matrix_np(e)
+    R = cf.rotation_to_matrix(e, "euler_xyz")
     np.testing.assert_allclose(R, rt.euler_xyz_to_matrix(torch.as_tensor(e)).numpy(),
                                atol=1e-12)
     np.testing.assert_allclose(R, Rotation.from_euler("XYZ", e).as_matrix(), atol=1e-12)
     d6 = rng.normal(size=(500, 6))
-    np.testing.assert_allclose(cf.rot6d_to_matrix_np(d6),
+    np.testing.assert_allclose(cf.rotation_to_matrix(d6, "rot6d"),
                                rt.rot6d_to_matrix(torch.as_tensor(d6)).numpy(), atol=1e-12)
-    np.testing.assert_allclose(cf.rot6d_to_matrix_np(d6), rot6d_decode(d6), atol=1e-12)
+    np.testing.assert_allclose(cf.rotation_to_matrix(d6, "rot6d"), rot6d_decode(d6), atol=1e-12)
     Rq = np.concatenate([Rotation.random(500, random_state=80).as_matrix(),
                          np.stack([np.diag(d) for d in ([1, -1, -1], [-1, 1, -1], [-1, -1, 1],
                                                         [1, 1, 1])]),
                          Rotation.from_rotvec(rng.normal(size=(20, 3)) * 1e-9).as_matrix(),
                          Rotation.from_rotvec(_near_pi(rng, 20)).as_matrix()])
-    q = cf.matrix_to_quat_np(Rq)
-    ref = rt.matrix_to_quaternion(torch.as_tensor(Rq)).numpy()
+    q = cf.matrix_to_quat(Rq).astype(np.float64)            # float32, the stored form
+    ref = Rotation.from_matrix(Rq).as_quat()[:, [3, 0, 1, 2]]
     assert (q[:, 0] >= 0).all()
     d = np.minimum(np.abs(q - ref).max(1), np.abs(q + ref).max(1))  # sign free only at w = 0
-    assert d.max() < 1e-12
+    assert d.max() < 1e-7
     np.testing.assert_allclose(Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix(), Rq,
-                               atol=1e-12)
+                               atol=1e-6)
     assert not cf.not_rotation(Rq).any()
     assert cf.not_rotation(np.stack([np.diag([1, 1, -1.0]), 2 * np.eye(3)])).all()
 
@@ -755,9 +758,9 @@ def test_export_rotation_reuses_only_matching_source_values():
     out, reused = cf.export_rotation(quat_changed, src, form, "euler_xyz")
     assert reused.tolist() == [False] + [True] * 5
     np.testing.assert_array_equal(out[1:].view(np.int32), e[1:].view(np.int32))
-    np.testing.assert_allclose(cf.euler_xyz_to_matrix_np(out[:1]),
+    np.testing.assert_allclose(cf.rotation_to_matrix(out[:1], "euler_xyz"),
                                cf.quat_to_matrix(quat_changed[:1]), atol=1e-6)
     out6, reused6 = cf.export_rotation(quat, src, form, "rot6d")
     assert not reused6.any() and out6.shape == (6, 6)
-    np.testing.assert_allclose(cf.rot6d_to_matrix_np(out6), cf.euler_xyz_to_matrix_np(e),
+    np.testing.assert_allclose(cf.rotation_to_matrix(out6, "rot6d"), cf.rotation_to_matrix(e, "euler_xyz"),
                                atol=1e-6)

@@ -18,22 +18,35 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.hands import generator as hg
-from pipeline.synthesis.contact_candidates import hand_geometry
 from pipeline.core.errors import InputError
-from pipeline.synthesis.energy import (alignment, coarse_sdf, force_closure, grasp_terms,
-                                   joint_limits, link_points, penetration, row_penetration,
-                                   sdf_normals, self_penetration)
-from pipeline.synthesis.optimize import (SynthesisConfig, augment_from_seeds, stored_object_target,
-                                      synthesize)
+from pipeline.hands import generator as hg
+from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
 from pipeline.hands.record import compute_hand_record
 from pipeline.hands.store import read_hand, write_hands
-from pipeline.hands.kinematics import HandKinematics
 from pipeline.objects.folder import read_object as read_object_folder
 from pipeline.objects.generator import default_objects, write_object
 from pipeline.objects.record import compute_object_record
 from pipeline.objects.store import read_object, write_objects
+from pipeline.synthesis.contact_candidates import hand_geometry
+from pipeline.synthesis.energy import (
+    alignment,
+    coarse_sdf,
+    force_closure,
+    grasp_terms,
+    joint_limits,
+    link_points,
+    penetration,
+    row_penetration,
+    sdf_normals,
+    self_penetration,
+)
+from pipeline.synthesis.optimize import (
+    SynthesisConfig,
+    augment_from_seeds,
+    stored_object_target,
+    synthesize,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 BOX = "somo+box_8cm"               # 8 cm cube standing on z = 0: centre (0, 0, 0.04)

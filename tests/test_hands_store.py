@@ -12,11 +12,11 @@ import zarr
 
 from pipeline.core.errors import InputError, SchemaError
 from pipeline.hands.generator import preset, write_hand
+from pipeline.hands.joint_order import reorder
+from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand, palm_link
 from pipeline.hands.record import compute_hand_record
 from pipeline.hands.store import open_hands_store, read_hand, write_hands
-from pipeline.hands.joint_order import reorder
-from pipeline.hands.kinematics import HandKinematics
 from schemas.core import validate_group
 from schemas.hands import HAND_GROUP
 

@@ -14,16 +14,16 @@ import pytorch_kinematics as pk
 import torch
 import yourdfpy
 from lxml import etree
+from reference_urdf import original_urdf_fixed
 from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from pipeline.geometry import rotations as rt
-from pipeline.hands.model import HandModel, load_hand
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.model import HandModel, load_hand
 from pipeline.hands.prior import PriorConfig, sample_prior, sample_root_rotations
 from pipeline.hands.urdf import to_urdf_string
-from reference_urdf import original_urdf_fixed
 
 HANDS = ["cmap_allegro", "cmap_barrett", "cmap_ezgripper", "cmap_robotiq_3finger",
          "cmap_shadowhand", "allegro", "barrett", "shadow"]

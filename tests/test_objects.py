@@ -12,14 +12,15 @@ import torch
 import trimesh
 from typer.testing import CliRunner
 
-from pipeline.objects.decomposition import DecompositionParams, decompose
 from pipeline.core.errors import InputError
+from pipeline.objects.decomposition import DecompositionParams, decompose
 from pipeline.objects.folder import discover_objects, read_object
 from pipeline.objects.generator import default_objects, write_object
 from pipeline.objects.mesh import load_object_mesh, surface_sample
 from pipeline.objects.record import compute_object_record
 from pipeline.objects.sdf import SDFGrid, build_sdf_grid
-from pipeline.objects.store import open_objects_store, read_object as read_stored
+from pipeline.objects.store import open_objects_store
+from pipeline.objects.store import read_object as read_stored
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "assets" / "objects"

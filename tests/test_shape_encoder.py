@@ -17,6 +17,7 @@ import torch
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
+from pipeline.core.errors import InputError
 from pipeline.shape.checkpoint import (
     config_to_triposg,
     load_encoder,
@@ -24,7 +25,6 @@ from pipeline.shape.checkpoint import (
     read_encoder_tensors,
     save_checkpoint,
 )
-from pipeline.core.errors import InputError
 from pipeline.shape.encoder import (
     PRESETS,
     Attention,

@@ -16,12 +16,17 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline.core.errors import HandFolderError, MeshNotFoundError, SomoError, URDFError
+from pipeline.core.errors import (
+    HandFolderError,
+    MeshNotFoundError,
+    SomoError,
+    URDFError,
+)
 from pipeline.hands.folder import content_hash
-from pipeline.hands.model import load_hand
-from pipeline.hands.record import compute_hand_record
 from pipeline.hands.links import MeshCache, link_mesh
 from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.model import load_hand
+from pipeline.hands.record import compute_hand_record
 from pipeline.hands.urdf import origin_matrix, parse_urdf
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

@@ -7,12 +7,15 @@ The project root is the nearest folder, from the working directory up, that hold
 from __future__ import annotations
 
 import os
+from dataclasses import MISSING, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
 
-from pipeline.core.errors import ParamsError
+from pipeline.core.errors import InputError, ParamsError
+
+T = TypeVar("T")
 
 PARAMS_FILE = "params.yaml"
 
@@ -76,3 +79,45 @@ def resolve_path(value: Path | None, params: dict[str, Any], key: str, root: Pat
     if value is None:
         return param(params, key, Path, root=root)
     return value if value.is_absolute() else root / value
+
+
+def config_from_params(cls: type[T], params: dict[str, Any], key: str, *, root: Path,
+                       overrides: dict[str, Any] | None = None,
+                       ignore: tuple[str, ...] = ()) -> T:
+    """The config dataclass ``cls`` from the mapping at ``key`` (+ ``overrides``), the one way
+    params become configs.
+
+    Unknown keys (other than ``ignore``: the section's non-config keys) are a ParamsError; a
+    value whose field default is a number, bool or string is converted to that type (a YAML
+    ``1`` for a float field becomes ``1.0``), a list for a tuple field becomes a tuple; the
+    dataclass's own checks (``__post_init__``, a ``check()`` method) run, and what they raise
+    becomes a ParamsError naming params.yaml.
+    """
+    raw = {k: v for k, v in param(params, key, dict, root=root).items() if k not in ignore}
+    raw.update(overrides or {})
+    where = root / PARAMS_FILE
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(raw) - set(names))
+    if unknown:
+        raise ParamsError(f"unknown {key} key(s) {unknown}", path=where,
+                          fix=f"use the fields of {cls.__name__} ({cls.__module__})")
+    try:
+        values = {}
+        for k, v in raw.items():
+            f = names[k]
+            default = f.default if f.default is not MISSING else None
+            if isinstance(default, (bool, int, float, str)) and not isinstance(v, (list, dict)):
+                v = type(default)(v)
+            elif isinstance(default, tuple) and isinstance(v, list):
+                v = tuple(v)
+            values[k] = v
+        cfg = cls(**values)
+        check = getattr(cfg, "check", None)
+        if callable(check):
+            check()
+    except InputError as e:
+        raise ParamsError(f"{key}: {e.what}", path=where, fix=e.fix) from None
+    except (TypeError, ValueError) as e:
+        raise ParamsError(f"bad {key} value ({e})", path=where,
+                          fix=f"give values of the types of {cls.__name__}'s fields") from None
+    return cfg

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.geometry import rotations as rt
 from pipeline.core.errors import InputError
+from pipeline.geometry import rotations as rt
 
 # Bump when the importer's output for the same input changes.
 IMPORTER_REVISION = 1
@@ -143,70 +143,12 @@ def _t64(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float64))
 
 
-# The import path converts 10⁵–10⁶ roots at once. pipeline.geometry.rotations (pytorch3d's batched torch
-# code) costs ~0.5 s per 200k rows and conversion there; these closed forms in numpy float64
-# give the same results (tests compare them to pipeline.geometry.rotations to 1e-12) in ~20 ms.
-
-
-def euler_xyz_to_matrix_np(e: np.ndarray) -> np.ndarray:
-    """(N, 3) intrinsic XYZ (roll, pitch, yaw) → (N, 3, 3) ``Rx(roll) · Ry(pitch) · Rz(yaw)``."""
-    e = e.astype(np.float64)
-    ca, cb, cc = np.cos(e[:, 0]), np.cos(e[:, 1]), np.cos(e[:, 2])
-    sa, sb, sc = np.sin(e[:, 0]), np.sin(e[:, 1]), np.sin(e[:, 2])
-    R = np.empty((len(e), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 0, 2] = cb * cc, -cb * sc, sb
-    R[:, 1, 0], R[:, 1, 1], R[:, 1, 2] = sa * sb * cc + ca * sc, ca * cc - sa * sb * sc, -sa * cb
-    R[:, 2, 0], R[:, 2, 1], R[:, 2, 2] = sa * sc - ca * sb * cc, ca * sb * sc + sa * cc, ca * cb
-    return R
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
-
-
-def rot6d_to_matrix_np(d6: np.ndarray) -> np.ndarray:
-    """(N, 6) ``[R00, R10, R20, R01, R11, R21]`` → (N, 3, 3), the symmetric Gram–Schmidt of the
-    CMap code (as :func:`pipeline.geometry.rotations.rot6d_to_matrix`)."""
-    d6 = d6.astype(np.float64)
-    a, b = _unit(d6[:, 0:3]), _unit(d6[:, 3:6])
-    m, d = _unit(a + b), _unit(a - b)
-    x, y = _unit(m + d), _unit(m - d)
-    return np.stack([x, y, np.cross(x, y)], axis=-1)
-
-
-def matrix_to_quat_np(R: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) → (N, 4) float64 wxyz, w >= 0, unit (Shepperd: per row the best-conditioned of
-    the four formulas, as :func:`pipeline.geometry.rotations.matrix_to_quaternion`)."""
-    m = R.reshape(-1, 9).T                          # (9, N): m[3 * i + j] = R[:, i, j]
-    s = np.sqrt(np.maximum(0.0, np.stack([1 + m[0] + m[4] + m[8], 1 + m[0] - m[4] - m[8],
-                                          1 - m[0] + m[4] - m[8], 1 - m[0] - m[4] + m[8]])))
-    k = s.argmax(axis=0)
-    q = np.empty((len(R), 4))
-    for c in range(4):
-        i = np.flatnonzero(k == c)
-        if not len(i):
-            continue
-        r = m[:, i]
-        sk = s[c, i]
-        f = 0.5 / sk
-        if c == 0:
-            q[i] = np.stack([0.5 * sk, (r[7] - r[5]) * f, (r[2] - r[6]) * f, (r[3] - r[1]) * f], 1)
-        elif c == 1:
-            q[i] = np.stack([(r[7] - r[5]) * f, 0.5 * sk, (r[3] + r[1]) * f, (r[2] + r[6]) * f], 1)
-        elif c == 2:
-            q[i] = np.stack([(r[2] - r[6]) * f, (r[3] + r[1]) * f, 0.5 * sk, (r[5] + r[7]) * f], 1)
-        else:
-            q[i] = np.stack([(r[3] - r[1]) * f, (r[2] + r[6]) * f, (r[5] + r[7]) * f, 0.5 * sk], 1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    return np.where(q[:, :1] < 0, -q, q)
-
-
 def rotation_to_matrix(rot: np.ndarray, rotation: str) -> np.ndarray:
     """(N, 3) Euler XYZ or (N, 6) rot6d → (N, 3, 3) float64 (object ← root)."""
     if rotation == "euler_xyz":
-        return euler_xyz_to_matrix_np(rot)
+        return rt.euler_xyz_to_matrix(_t64(rot)).numpy()
     if rotation == "rot6d":
-        return rot6d_to_matrix_np(rot)
+        return rt.rot6d_to_matrix(_t64(rot)).numpy()
     raise ValueError(f"unknown rotation form {rotation!r}")
 
 
@@ -222,7 +164,7 @@ def matrix_to_rotation(R: np.ndarray, rotation: str) -> np.ndarray:
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     """(N, 3, 3) → (N, 4) float32 unit quaternions wxyz, w >= 0 (computed in float64)."""
-    return matrix_to_quat_np(R).astype(np.float32)
+    return rt.matrix_to_quaternion(_t64(R)).numpy().astype(np.float32)
 
 
 def quat_to_matrix(quat: np.ndarray) -> np.ndarray:

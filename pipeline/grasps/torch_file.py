@@ -34,7 +34,6 @@ import torch
 from pipeline.core.errors import InputError
 from schemas.grasps import REJECT_REASONS
 
-
 GATHER_VALUES = 1 << 22  # values per vectorised gather (bounds the index array: 32 MB)
 GATHER_ROWS = 1 << 14    # rows per gather chunk (bounds the file pages touched: ≤ 64 MB)
 

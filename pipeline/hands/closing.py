@@ -26,15 +26,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from pipeline.geometry.transforms import transform_link_points
 from pipeline.hands.kinematics import HandKinematics
 
 _REL_TOL = 1e-4
-
-
-def _world_points(kin: HandKinematics, q: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """q: (B, J), points: (L, P, 3) link frame → (B, L, P, 3) root frame."""
-    T = kin.link_poses(q)                                           # (B, L, 4, 4)
-    return torch.einsum("blij,lpj->blpi", T[..., :3, :3], points) + T[:, :, None, :3, 3]
 
 
 def _closing_measure(p: torch.Tensor, moved: torch.Tensor, palm: int | None) -> torch.Tensor:
@@ -68,7 +63,7 @@ def closing_directions(kin: HandKinematics, points: np.ndarray, palm: int | None
     ar = torch.arange(D)
     q[2 * ar, dof], q[2 * ar + 1, dof] = lo[dof], hi[dof]
     with torch.no_grad():
-        p = _world_points(kin, kin.apply_mimic(q), pts)              # (2D+1, L, P, 3)
+        p = transform_link_points(kin.link_poses(kin.apply_mimic(q)), pts)              # (2D+1, L, P, 3)
     sign_dof = torch.zeros(D, dtype=torch.int8)
     for i in range(D):
         moved = (p[2 * i] - p[2 * i + 1]).abs().amax(dim=(1, 2)) > 1e-9   # (L,)

@@ -14,8 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 import pytorch_kinematics as pk
+import torch
 
 from pipeline.core.errors import SchemaError
 

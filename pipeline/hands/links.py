@@ -13,7 +13,6 @@ centred, ``length`` = cylinder length (capsule: between the sphere centres).
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +20,7 @@ import numpy as np
 import trimesh
 
 from pipeline.core.errors import URDFError
+from pipeline.core.seeding import keyed_seed
 from pipeline.hands.mesh_paths import MeshResolver
 from pipeline.hands.urdf import Geometry, Link, Shape
 
@@ -102,7 +102,7 @@ def link_mesh(link: Link, cache: MeshCache) -> trimesh.Trimesh | None:
 
 def link_seed(seed: int, link_name: str) -> int:
     """A per-link seed, stable across Python runs and link orders."""
-    return (seed * 1_000_003 + zlib.crc32(link_name.encode())) % (2**32)
+    return keyed_seed(seed, link_name)
 
 
 def sample_link_surface(mesh: trimesh.Trimesh, k: int, seed: int) -> LinkSurface:

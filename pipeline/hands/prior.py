@@ -18,8 +18,12 @@ from dataclasses import dataclass
 
 import torch
 
+from pipeline.geometry.rotations import (
+    euler_xyz_to_matrix,
+    matrix_to_axis_angle,
+    random_rotations,
+)
 from pipeline.hands.kinematics import HandKinematics
-from pipeline.geometry.rotations import euler_xyz_to_matrix, matrix_to_axis_angle, random_rotations
 
 ROOT_ROTATIONS = ("uniform", "euler")
 

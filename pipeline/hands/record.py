@@ -13,10 +13,10 @@ import numpy as np
 import torch
 
 from pipeline.hands.closing import closing_directions
-from pipeline.hands.model import HandModel, palm_link
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.links import MeshCache, link_mesh, link_seed, sample_link_surface
 from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.model import HandModel, palm_link
 
 # A token link this many times larger than the median link is probably not part of the grasping
 # hand (a stand, a mount, a long forearm): say so, and how to exclude it.

@@ -12,17 +12,18 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.core.errors import SchemaError
-from pipeline.hands.record import HandRecord
+from pipeline.core.paths import relative_to_root
+from pipeline.hands.folder import content_hash
 from pipeline.hands.kinematics import KinematicSpec
-from pipeline.store.zarr_groups import StoredGroup, open_store, read_group, write_manifest, write_store
+from pipeline.hands.record import HandRecord
+from pipeline.store.zarr_groups import (
+    StoredGroup,
+    open_store,
+    read_group,
+    write_manifest,
+    write_store,
+)
 from schemas.hands import HAND_GROUP, HANDS_MANIFEST, HANDS_STORE
-
-
-def _rel(path: Path, root: Path) -> str:
-    try:
-        return path.resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        return path.resolve().as_posix()
 
 
 def _group_payload(rec: HandRecord, project_root: Path) -> tuple[dict[str, np.ndarray], dict]:
@@ -50,7 +51,7 @@ def _group_payload(rec: HandRecord, project_root: Path) -> tuple[dict[str, np.nd
         "mimic": {k: [v[0], v[1], v[2]] for k, v in h.mimic.items()},
         "root_link": h.root_link,
         "virtual_root_joints": list(h.virtual_root.joint_names) if h.virtual_root else [],
-        "urdf": _rel(h.source.urdf_path, project_root),
+        "urdf": relative_to_root(h.source.urdf_path, project_root),
         "kinematic_urdf": h.kinematic_urdf(),
         "content_hash": h.content_hash,
         "n_points": int(rec.n_points),
@@ -63,7 +64,7 @@ def _group_payload(rec: HandRecord, project_root: Path) -> tuple[dict[str, np.nd
 def manifest_table(records: list[HandRecord], project_root: Path) -> pa.Table:
     rows = [{
         "hand": r.hand.name,
-        "urdf": _rel(r.hand.source.urdf_path, project_root),
+        "urdf": relative_to_root(r.hand.source.urdf_path, project_root),
         "content_hash": r.hand.content_hash,
         "n_dof": r.hand.n_dof,
         "n_joints": r.hand.n_joints,
@@ -112,3 +113,29 @@ def read_hand(store: Path, name: str) -> StoredHand:
                                               "`somo-data hands build`") from None
         raise
     return StoredHand(g.name, g.arrays, g.attrs, g.dims)
+
+
+def require_hands(names: list[str] | tuple[str, ...] | None, store: Path) -> list[str]:
+    """The store's hand names, after checking that every one of ``names`` is among them
+    (SchemaError naming the first that is not, and how to add it)."""
+    have = open_hands_store(store)
+    for h in names or []:
+        if h not in have:
+            raise SchemaError(f"hand {h!r} is not in the hands store (it has {have})",
+                              path=store, fix="add its folder to data/hands/ and run "
+                                              "`somo-data hands build`")
+    return have
+
+
+def hand_source_folder(sh: StoredHand, hands_dir: Path, project_root: Path, store: Path
+                       ) -> Path:
+    """The folder the hands store built ``sh`` from, checked by content hash (SchemaError when
+    the folder changed since the store was built)."""
+    urdf = (project_root / sh.attrs["urdf"]).resolve()
+    candidates = [hands_dir / sh.name] + [p for p in urdf.parents if p.name == sh.name]
+    for c in candidates:
+        if c.is_dir() and content_hash(c) == sh.attrs["content_hash"]:
+            return c
+    raise SchemaError(f"hand {sh.name!r}: no folder with the content the hands store was built "
+                      f"from (looked at {', '.join(str(c) for c in candidates[:3])})",
+                      path=store, fix="rerun `somo-data hands build` after changing a hand folder")

@@ -9,7 +9,12 @@ import numpy as np
 
 from pipeline.objects.decomposition import ConvexParts, DecompositionParams, decompose
 from pipeline.objects.folder import ObjectSource, mesh_hash
-from pipeline.objects.mesh import ObjectMesh, load_object_mesh, surface_sample, volume_and_mass
+from pipeline.objects.mesh import (
+    ObjectMesh,
+    load_object_mesh,
+    surface_sample,
+    volume_and_mass,
+)
 from pipeline.objects.sdf import build_sdf_grid
 
 

@@ -27,12 +27,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import igl
 import numpy as np
 import torch
 import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
+
+from pipeline.geometry.winding import inside_mesh
 
 
 def grid_axes(bounds: np.ndarray, resolution: int, margin: float) -> tuple[np.ndarray, float]:
@@ -61,9 +62,7 @@ def build_sdf_grid(mesh: trimesh.Trimesh, surface: np.ndarray, watertight: bool,
     surf = ndimage.binary_dilation(surf, iterations=1)
     # 2. inside
     if watertight:
-        w = igl.fast_winding_number(np.asarray(mesh.vertices, dtype=np.float64),
-                                    np.asarray(mesh.faces, dtype=np.int64), g)
-        inside = (np.abs(w) > 0.5).reshape(R, R, R)
+        inside = inside_mesh(mesh.vertices, mesh.faces, g).reshape(R, R, R)
     else:
         labels, _ = ndimage.label(~surf)
         border = np.unique(np.concatenate([labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(),

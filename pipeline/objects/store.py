@@ -9,9 +9,16 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from pipeline.core.errors import SchemaError
 from pipeline.objects.record import ObjectRecord
 from pipeline.objects.sdf import SDFGrid
-from pipeline.store.zarr_groups import StoredGroup, open_store, read_group, write_manifest, write_store
+from pipeline.store.zarr_groups import (
+    StoredGroup,
+    open_store,
+    read_group,
+    write_manifest,
+    write_store,
+)
 from schemas.objects import OBJECT_GROUP, OBJECTS_MANIFEST, OBJECTS_STORE
 
 
@@ -83,3 +90,15 @@ class StoredObject(StoredGroup):
 def read_object(store: Path, object_id: str) -> StoredObject:
     g = read_group(store, object_id, OBJECT_GROUP)
     return StoredObject(g.name, g.arrays, g.attrs, g.dims)
+
+
+def require_objects(ids: list[str] | tuple[str, ...] | None, store: Path) -> list[str]:
+    """The store's object ids, after checking that every one of ``ids`` is among them
+    (SchemaError naming the first that is not, and how to add it)."""
+    have = open_objects_store(store)
+    for o in ids or []:
+        if o not in have:
+            raise SchemaError(f"object {o!r} is not in the objects store", path=store,
+                              fix="add its folder to data/objects/ and run "
+                                  "`somo-data objects build`")
+    return have

@@ -39,10 +39,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from pipeline.hands.model import HandModel
+from pipeline.geometry.sampling import farthest_point_indices
 from pipeline.hands.links import MeshCache, geometry_mesh
 from pipeline.hands.mesh_paths import MeshResolver
-from pipeline.physics.bodies import ObjectBody, PhysicsHand
+from pipeline.hands.model import HandModel
 from pipeline.hands.urdf import (
     Geometry,
     Inertial,
@@ -52,27 +52,12 @@ from pipeline.hands.urdf import (
     subtree,
     to_urdf_string,
 )
+from pipeline.physics.bodies import ObjectBody, PhysicsHand
 
 HAND_DENSITY = 1000.0     # kg/m³ for links whose URDF gives no mass (≈ plastic/aluminium shell)
 MIN_MASS = 1e-3           # kg
 MIN_INERTIA = 1e-8        # kg·m²
 _PRIMITIVES = ("box", "sphere", "cylinder", "capsule")
-
-
-def farthest_points(points: np.ndarray, k: int) -> np.ndarray:
-    """Indices of ``k`` farthest-point samples of ``points`` (N, 3), starting from the point
-    farthest from the centroid (deterministic)."""
-    n = len(points)
-    if n <= k:
-        return np.arange(n)
-    d = np.linalg.norm(points - points.mean(0), axis=1)
-    idx = [int(d.argmax())]
-    dist = np.linalg.norm(points - points[idx[0]], axis=1)
-    for _ in range(k - 1):
-        i = int(dist.argmax())
-        idx.append(i)
-        dist = np.minimum(dist, np.linalg.norm(points - points[i], axis=1))
-    return np.array(idx)
 
 
 def capped_hull(vertices: np.ndarray, max_vertices: int) -> trimesh.Trimesh:
@@ -84,7 +69,7 @@ def capped_hull(vertices: np.ndarray, max_vertices: int) -> trimesh.Trimesh:
     hull = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64)).convex_hull \
         if not isinstance(vertices, trimesh.Trimesh) else vertices.convex_hull
     if len(hull.vertices) > max_vertices:
-        keep = hull.vertices[farthest_points(hull.vertices, max_vertices)]
+        keep = hull.vertices[farthest_point_indices(hull.vertices, max_vertices)]
         hull = trimesh.convex.convex_hull(keep)
     return hull
 

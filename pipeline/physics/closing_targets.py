@@ -13,16 +13,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from pipeline.geometry.transforms import transform_link_points
 from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.store import StoredHand
 from pipeline.objects.sdf import SDFGrid
+from pipeline.objects.store import StoredObject
 
-
-def _world_points(kin: HandKinematics, q: torch.Tensor, root_pose: torch.Tensor,
-                  points: torch.Tensor) -> torch.Tensor:
-    """q (B, J) as stored, root_pose (B, 4, 4) object frame, points (L, P, 3) link frame →
-    (B, L, P, 3) object frame."""
-    T = kin.link_poses(q, root_pose, mimic=False)
-    return torch.einsum("blij,lpj->blpi", T[..., :3, :3], points) + T[:, :, None, :3, 3]
+SIGN_POINTS = 32          # surface samples per link for the closing-direction test
+TARGET_BATCH = 64         # grasps per batch for closing signs / penetration
 
 
 @dataclass(frozen=True)
@@ -92,7 +90,7 @@ def closing_signs(geom: ClosingGeometry, q: np.ndarray, root_pose: np.ndarray, s
         F = kin.chain.forward_kinematics_tensor(qt)                          # (Fr, B, 4, 4)
         TL = rt[:, None] @ F.index_select(0, kin.frame_index).transpose(0, 1)  # (B, L, 4, 4)
         TJ = rt[:, None] @ F.index_select(0, geom.child_frame).transpose(0, 1)  # (B, J, 4, 4)
-        p = torch.einsum("blij,lpj->blpi", TL[..., :3, :3], geom.points) + TL[:, :, None, :3, 3]
+        p = transform_link_points(TL, geom.points)
     x = p.detach().to(sdf.values.dtype).requires_grad_(True)
     d = sdf(x)
     (grad,) = torch.autograd.grad(d.sum(), x)
@@ -146,6 +144,53 @@ def penetration_depth(kin: HandKinematics, points: np.ndarray, q: np.ndarray,
         for i in range(0, len(q), batch):
             qt = torch.as_tensor(q[i:i + batch], dtype=torch.float32)
             rt = torch.as_tensor(root_pose[i:i + batch], dtype=torch.float32)
-            d = sdf(_world_points(kin, qt, rt, pts))                          # (b, L, P)
+            T = kin.link_poses(qt, rt, mimic=False)                           # (b, L, 4, 4)
+            d = sdf(transform_link_points(T, pts))                            # (b, L, P)
             out[i:i + batch] = (-d.flatten(1).min(dim=1).values).clamp_min(0).numpy()
     return out
+
+
+@dataclass(frozen=True)
+class HandCloser:
+    """One hand's closing machinery, built once per hand (:func:`hand_closer`): its kinematics,
+    its :class:`ClosingGeometry` (``SIGN_POINTS`` samples per link) and every surface sample
+    ``points`` (L, K, 3), link frame, for the penetration depth."""
+
+    kin: HandKinematics
+    geometry: ClosingGeometry
+    points: np.ndarray
+
+
+def hand_closer(sh: StoredHand) -> HandCloser:
+    """The :class:`HandCloser` of a stored hand."""
+    kin = HandKinematics(sh.kinematic_spec())
+    pts = np.asarray(sh.arrays["link_points"][..., :3], dtype=np.float32)      # (L, K, 3)
+    step = max(1, pts.shape[1] // SIGN_POINTS)
+    geom = closing_geometry(kin, pts[:, ::step], sh.arrays["joint_axis"], sh.attrs["joint_types"])
+    return HandCloser(kin, geom, pts)
+
+
+def grasp_targets(closer: HandCloser, sh: StoredHand, obj: StoredObject, q: np.ndarray,
+                  root_pose: np.ndarray, *, min_cos: float, open_fraction: float,
+                  squeeze_fraction: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Everything the test of n grasps of one (hand, object) pair starts from.
+
+    Args:
+        q: (n, J) joint values as stored; root_pose: (n, 4, 4) root frame in the object frame.
+        min_cos, open_fraction, squeeze_fraction: the protocol's values.
+
+    Returns:
+        (sign (n, J) int8, penetration (n,) float32 m, outer_q (n, J), inner_q (n, J)).
+    """
+    sdf = obj.sdf()
+    signs, pens = [], []
+    for i in range(0, len(q), TARGET_BATCH):
+        sl = slice(i, i + TARGET_BATCH)
+        signs.append(closing_signs(closer.geometry, q[sl], root_pose[sl], sdf, min_cos))
+        pens.append(penetration_depth(closer.kin, closer.points, q[sl], root_pose[sl], sdf))
+    sign = np.concatenate(signs) if signs else np.zeros(q.shape, np.int8)
+    pen = np.concatenate(pens) if pens else np.zeros(len(q), np.float32)
+    outer, inner = closing_targets(q, sign, sh.arrays["joint_lower"], sh.arrays["joint_upper"],
+                                   open_fraction, squeeze_fraction)
+    return sign, pen, outer, inner

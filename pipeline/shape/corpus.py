@@ -69,6 +69,8 @@ import pybullet_data
 import trimesh
 
 from pipeline.core.errors import InputError
+from pipeline.core.seeding import digest_seed
+from pipeline.geometry.winding import inside_mesh
 from pipeline.hands.generator import (
     PRESETS,
     HandSpec,
@@ -77,9 +79,9 @@ from pipeline.hands.generator import (
     validate_spec,
     write_hand,
 )
-from pipeline.hands.model import load_hand
 from pipeline.hands.links import MeshCache, link_mesh
 from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.model import load_hand
 from pipeline.objects.generator import default_objects
 from pipeline.shape.frames import unit_ball_frame
 
@@ -260,13 +262,10 @@ def _winding_sides(m: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     """(F,) bools: is the point a small offset in front of / behind each face's centroid inside
     the mesh (``|w| > 0.5``)? Offset: :data:`SIDE_OFFSET`, or a tenth of the face's size for
     smaller faces (slivers in creases would otherwise probe the neighbouring solid)."""
-    v = np.ascontiguousarray(m.vertices, dtype=np.float64)
-    f = np.ascontiguousarray(m.faces, dtype=np.int64)
     c = m.triangles_center
     n = m.face_normals * np.minimum(SIDE_OFFSET, 0.1 * np.sqrt(m.area_faces))[:, None]
-    w = igl.fast_winding_number(v, f, np.concatenate([c + n, c - n]))
-    inside = np.abs(w) > 0.5
-    return inside[: len(f)], inside[len(f):]
+    inside = inside_mesh(m.vertices, m.faces, np.concatenate([c + n, c - n]))
+    return inside[: len(m.faces)], inside[len(m.faces):]
 
 
 def _drop_buried_faces(m: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -356,8 +355,7 @@ def _from_canonical(v32: np.ndarray, faces: np.ndarray, center: np.ndarray, scal
 
 def shape_seed(seed: int, content_hash: str) -> int:
     """The per-shape random seed: a function of the base seed and the content only."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{content_hash}".encode()).digest()[:8],
-                          "little")
+    return digest_seed(seed, content_hash)
 
 
 def signed_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
@@ -372,8 +370,7 @@ def signed_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
     if len(p) == 0:
         return np.zeros(0)
     d2 = igl.point_mesh_squared_distance(p, v, f)[0]
-    w = igl.fast_winding_number(v, f, p)
-    return np.where(np.abs(w) > 0.5, -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
+    return np.where(inside_mesh(v, f, p), -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
 
 
 def probe_points() -> np.ndarray:
@@ -524,9 +521,7 @@ class _Candidate:
 
 
 def _sub_rng(seed: int, *key: object) -> np.random.Generator:
-    text = ":".join(str(k) for k in (seed, *key))
-    return np.random.default_rng(int.from_bytes(hashlib.sha256(text.encode()).digest()[:8],
-                                                "little"))
+    return np.random.default_rng(digest_seed(seed, *key))
 
 
 def pybullet_data_dir() -> Path:
@@ -721,8 +716,7 @@ def build_corpus(config: CorpusConfig, cache_dir: Path | None = None,
 
 def _unit_key(seed: int, content_hash: str) -> float:
     """A uniform number in [0, 1) from (seed, content hash)."""
-    d = hashlib.sha256(f"holdout:{seed}:{content_hash}".encode()).digest()
-    return int.from_bytes(d[:8], "little") / 2.0**64
+    return digest_seed("holdout", seed, content_hash) / 2.0**64
 
 
 def split_holdout(records: Sequence[ShapeRecord], fraction: float = 0.1, seed: int = 0

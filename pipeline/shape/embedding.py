@@ -14,12 +14,12 @@ in their object frame. All functions are deterministic for a given seed.
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from pipeline.core.seeding import keyed_seed
 from pipeline.shape.encoder import ShapeVAE, select_queries
 from pipeline.shape.frames import to_unit_ball, unit_ball_frame
 
@@ -92,7 +92,7 @@ def object_tokens(model: ShapeVAE, surface: np.ndarray, *, n_points: int = 2048,
 def partial_directions(n: int, seed: int, key: str) -> np.ndarray:
     """(n, 3) unit directions, uniform on the sphere, seeded by (seed, key) — e.g. key = the
     object id, so each object gets its own views and adding objects changes no other's."""
-    rng = np.random.default_rng((seed * 1_000_003 + zlib.crc32(key.encode())) % 2**32)
+    rng = np.random.default_rng(keyed_seed(seed, key))
     d = rng.normal(size=(n, 3))
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 

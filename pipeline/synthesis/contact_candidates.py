@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from pipeline.core.errors import InputError
+from pipeline.geometry.sampling import farthest_point_indices
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.urdf import RobotSpec, parse_urdf_text
 
@@ -80,21 +81,6 @@ class HandGeometry:
     palm_normal: torch.Tensor       # (3,) root frame unit vector at q_half
     q_open: torch.Tensor            # (J,)
     q_closed: torch.Tensor          # (J,)
-
-
-def fps(points: np.ndarray, k: int) -> np.ndarray:
-    """Farthest-point sampling. points: (N, 3) → (min(k, N),) indices, deterministic (starts
-    from the point farthest from the centroid)."""
-    n = len(points)
-    if k >= n:
-        return np.arange(n)
-    out = np.empty(k, dtype=np.int64)
-    out[0] = int(np.argmax(((points - points.mean(0)) ** 2).sum(1)))
-    d = ((points - points[out[0]]) ** 2).sum(1)
-    for i in range(1, k):
-        out[i] = int(np.argmax(d))
-        d = np.minimum(d, ((points - points[out[i]]) ** 2).sum(1))
-    return out
 
 
 def palm_index(kin: HandKinematics, robot: RobotSpec | None = None) -> int:
@@ -202,7 +188,7 @@ def link_spheres(pts: np.ndarray, k: int, shrink: float = 0.9) -> tuple[np.ndarr
     inner = np.maximum(half - r, 0.0)
     n = int(min(k, np.ceil(np.prod(1.0 + inner / max(r, 1e-9)))))
     core = np.clip(local, mid - inner, mid + inner)
-    core = core[fps(core, max(n, 1))]
+    core = core[farthest_point_indices(core, max(n, 1))]
     return core @ vt + c, np.full(len(core), r)
 
 
@@ -289,12 +275,12 @@ def hand_geometry(kin: HandKinematics, arrays: Mapping[str, np.ndarray], *,
             keep = np.flatnonzero(score >= contact_cos)
             if len(keep) < count:
                 keep = np.argsort(-score)[:count]
-            sel = keep[fps(pts[l, keep], count)]
+            sel = keep[farthest_point_indices(pts[l, keep], count)]
             c_link.append(np.full(len(sel), l))
             c_idx.append(sel)
         r_l = float(arrays["link_radius"][l])
         n_pen = int(np.clip(round(pen_min * (r_l / max(med_r, 1e-9)) ** 2), pen_min, pen_max))
-        sel = fps(pts[l], n_pen)
+        sel = farthest_point_indices(pts[l], n_pen)
         for g in spatial_groups(pts[l, sel], row_width):
             p_link.append(l)
             p_idx.append(sel[g])

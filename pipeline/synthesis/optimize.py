@@ -47,14 +47,28 @@ import numpy as np
 import torch
 from scipy.spatial import ConvexHull
 
-from pipeline.synthesis.contact_candidates import HandGeometry, fps, hand_geometry
 from pipeline.core.errors import InputError
-from pipeline.synthesis.energy import (TERMS, alignment, coarse_sdf, contact_points,
-                                   force_closure, grasp_terms, link_points, linear_independence,
-                                   sdf_normals, total_energy)
+from pipeline.geometry.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_rot6d,
+    rot6d_to_matrix,
+)
+from pipeline.geometry.sampling import farthest_point_indices
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.objects.sdf import SDFGrid
-from pipeline.geometry.rotations import axis_angle_to_matrix, matrix_to_rot6d, rot6d_to_matrix
+from pipeline.synthesis.contact_candidates import HandGeometry, hand_geometry
+from pipeline.synthesis.energy import (
+    TERMS,
+    alignment,
+    coarse_sdf,
+    contact_points,
+    force_closure,
+    grasp_terms,
+    linear_independence,
+    link_points,
+    sdf_normals,
+    total_energy,
+)
 
 Progress = Callable[[int], None]
 
@@ -184,7 +198,7 @@ def object_target(surface: np.ndarray, sdf: SDFGrid, *, hull_points: np.ndarray 
         return torch.as_tensor(x, dtype=torch.float32, device=device)
 
     return ObjectTarget(sdf, float(sdf.spacing), t(surface[:, :3].mean(0)), t(tri),
-                        t(hull.equations[:, :3]), t(area), t(sub[fps(sub, n_points)]))
+                        t(hull.equations[:, :3]), t(area), t(sub[farthest_point_indices(sub, n_points)]))
 
 
 def stored_object_target(obj, n_points: int = 256, device: str | torch.device = "cpu"

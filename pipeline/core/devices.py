@@ -1,0 +1,32 @@
+"""Where work runs: the torch device a ``device`` parameter names, and how many cores there are."""
+
+from __future__ import annotations
+
+import os
+
+import torch
+
+from pipeline.core.errors import ParamsError
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def pick_device(name: str) -> torch.device:
+    """``auto`` → CUDA when present, else CPU; ``cpu`` / ``cuda`` as named (ParamsError when
+    CUDA is asked for and absent, or the name is unknown)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ParamsError("device 'cuda' requested but no CUDA device is available",
+                          fix="use --device cpu or auto")
+    if name not in ("cpu", "cuda"):
+        raise ParamsError(f"unknown device {name!r}", fix="use auto, cpu or cuda")
+    return torch.device(name)
+
+
+def default_workers() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
