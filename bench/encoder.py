@@ -1,6 +1,7 @@
 """Shape encoder: throughput, pretrained vs untrained reconstruction, link-neighbour plausibility.
 
     python bench/encoder.py [--checkpoint artifacts/encoder/encoder.safetensors] [--no-baseline]
+                            [--small-seeds N]
 
 1. Throughput on this machine (torch threads as set, 2 cores here) at the checkpoint's preset:
    link clouds (512 points, ``embed.link_tokens`` queries, one hand's links per batch) and object
@@ -11,6 +12,10 @@
    a frozen *random* encoder (``freeze_encoder``) — IoU and SDF L1.
 3. Link-embedding neighbours on the hands of ../shared/assets/hands (never in the corpus):
    fingertips vs palms across hands (``pipeline/shape/evaluation.py``), pretrained vs random.
+4. ``--small-seeds N``: the short run of ``tests/test_encoder_pretraining.py`` (300 steps on a
+   small corpus) against the fair baseline with the same budget, for N training seeds — the
+   margin a test cannot assert (it is a few hundredths of IoU and changes sign between
+   machines), as mean ± std over seeds.
 """
 
 from __future__ import annotations
@@ -126,10 +131,48 @@ def neighbours(model: ShapeVAE, params: dict) -> None:
               f"{r.mean_tip_tip:.3f}, tip–palm {r.mean_tip_palm:.3f}")
 
 
+def small_runs(n_seeds: int) -> None:
+    """Pretrained vs frozen-random-encoder baseline, the test's small budget, ``n_seeds`` seeds."""
+    import tempfile
+
+    from pipeline.shape.corpus import CorpusConfig, build_corpus, split_holdout
+    from pipeline.shape.encoder import preset
+
+    cfg = preset("tiny")
+    with tempfile.TemporaryDirectory() as d:
+        records = build_corpus(CorpusConfig(n_random_objects=60, n_generated_hands=3,
+                                            n_object_variants=1, n_surface=2048, n_queries=4096,
+                                            seed=0), Path(d))
+    train, held = split_holdout(records, fraction=0.15, seed=0)
+    rows: dict[str, list[dict]] = {"pretrained": [], "random frozen encoder": []}
+    for seed in range(n_seeds):
+        base = PretrainConfig(steps=300, batch=8, queries=512, point_counts=(512, 1024),
+                              token_counts=(64, 128), warmup=20, seed=seed)
+        ev = {"n_points": 1024, "num_tokens": 128, "truncation": base.truncation, "seed": 0}
+        for name, frozen in (("pretrained", False), ("random frozen encoder", True)):
+            pc = PretrainConfig.from_dict({**base.to_dict(), "freeze_encoder": frozen})
+            model, _ = pretrain(train, cfg, pc)
+            rows[name].append(reconstruction_metrics(model, held, **ev))
+        print(f"  seed {seed}: pretrained IoU {rows['pretrained'][-1]['iou_uniform']:.3f}, "
+              f"frozen random {rows['random frozen encoder'][-1]['iou_uniform']:.3f}", flush=True)
+    print(f"  {len(held)} held-out shapes, 300 steps, {n_seeds} seeds (mean ± std)")
+    print("  | encoder | IoU uniform | IoU near-surface | SDF L1 (band) |")
+    print("  |---|---|---|---|")
+    for name, ms in rows.items():
+        cells = []
+        for k in ("iou_uniform", "iou_near", "sdf_l1"):
+            v = np.array([m[k] for m in ms])
+            cells.append(f"{v.mean():.3f} ± {v.std():.3f}" if k != "sdf_l1"
+                         else f"{v.mean():.4f} ± {v.std():.4f}")
+        print(f"  | {name} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "artifacts/encoder/encoder.safetensors")
     ap.add_argument("--no-baseline", action="store_true")
+    ap.add_argument("--small-seeds", type=int, default=0,
+                    help="also run the test-sized comparison for this many seeds")
     a = ap.parse_args()
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     report = json.loads(a.checkpoint.with_suffix(".json").read_text())
@@ -141,6 +184,9 @@ def main() -> None:
     reconstruction(a.checkpoint, report, params["encoder"]["holdout"], not a.no_baseline)
     print("3. link neighbours (../shared hands)")
     neighbours(model, params)
+    if a.small_seeds:
+        print("4. test-sized run vs the fair baseline")
+        small_runs(a.small_seeds)
 
 
 if __name__ == "__main__":

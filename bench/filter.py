@@ -74,14 +74,13 @@ def run_filter(proj: Path, grasps: Path, workers: int) -> tuple[float, float, st
 def one_process_rate(proj: Path, grasps: Path) -> float:
     """Tests/s of the same grasps simulated in this process, no workers: the reference for the
     machine's speed at the time (this VM's drifts by up to 1.7x within an hour)."""
-    import numpy as np
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from pipeline.grasps.table import pose_matrices, q_matrix
-    from pipeline.physics.closing_targets import grasp_targets, hand_closer
+    from pipeline.grasps.table import pose_matrices
+    from pipeline.physics.closing_targets import hand_closer
     from pipeline.physics.pair_assets import PhysicsAssets
-    from pipeline.physics.stability import Protocol, StabilityWorld
+    from pipeline.physics.runner import redirect_native_output, restore_native_output
+    from pipeline.physics.stability import Protocol
 
     table = pq.read_table(grasps)
     hand = table.column("hand")[0].as_py()
@@ -91,7 +90,25 @@ def one_process_rate(proj: Path, grasps: Path) -> float:
     sh = assets.hand(hand)
     closer, T = hand_closer(sh), pose_matrices(table)
     objs = table.column("object").to_numpy(zero_copy_only=False)
-    proto, n, busy = Protocol(), 0, 0.0
+    proto = Protocol()
+    sys.stdout.flush()
+    saved = redirect_native_output(os.devnull)     # pybullet's URDF parse chatter
+    try:
+        n, busy = _simulate(assets, hand, sh, closer, table, T, objs, proto)
+    finally:
+        restore_native_output(saved)
+    return n / busy
+
+
+def _simulate(assets, hand, sh, closer, table, T, objs, proto) -> tuple[int, float]:
+    import numpy as np
+    import pyarrow as pa
+
+    from pipeline.grasps.table import q_matrix
+    from pipeline.physics.closing_targets import grasp_targets
+    from pipeline.physics.stability import StabilityWorld
+
+    n, busy = 0, 0.0
     for oid in sorted(set(objs.tolist())):
         idx = np.flatnonzero(objs == oid)
         _, _, outer, inner = grasp_targets(
@@ -106,7 +123,7 @@ def one_process_rate(proj: Path, grasps: Path) -> float:
             busy += time.perf_counter() - t
             n += 1
         world.close()
-    return n / busy
+    return n, busy
 
 
 def main() -> None:

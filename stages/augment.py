@@ -68,7 +68,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
             device: Annotated[str | None, typer.Option(
                 help="auto | cpu | cuda [params: augment.device]")] = None,
             ) -> None:
-    """The ``augment`` stage: synthesise grasps (or grow a seed set) by energy optimisation."""
+    """The augment stage (DVC): synthesise grasps (or grow a seed set) by energy optimisation."""
     t0 = time.perf_counter()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)

@@ -10,7 +10,7 @@ from stages import encoder as encoder_stage
 from stages import filter as filter_stage
 from stages import grasps, hands, objects, prior
 
-app = typer.Typer(no_args_is_help=True, add_completion=False,
+app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode=None,
                   help="Build, check and use dexterous-grasp datasets for many robot hands.")
 app.add_typer(hands.app, name="hands")
 app.add_typer(objects.app, name="objects")
@@ -24,8 +24,29 @@ app.add_typer(encoder_stage.app, name="encoder")
 app.command("embed")(embed_stage.embed)
 
 
+METAVARS = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "Path": "PATH", "bool": ""}
+
+
+def plain_metavars(command):
+    """Help for people: the usual metavars (TEXT, INTEGER, FLOAT, PATH; none on a flag) instead
+    of typer's ``<str>`` / ``<bool>`` / ``<list[str]>``, on every sub-command."""
+    for p in command.params:
+        if p.metavar is not None or not hasattr(p, "bare_type"):
+            continue
+        if type(p).__name__ == "TyperArgument":
+            p.metavar = p.name.upper()                       # usage: somo-data hands check PATH
+            p.display_type_rich = lambda ctx=None: None      # no "<path>" after the name
+            continue
+        t = p.bare_type()
+        inner = t[len("list["):-1] if t.startswith("list[") else t
+        p.metavar = "" if getattr(p, "is_flag", False) else METAVARS.get(inner, inner.upper())
+    for sub in getattr(command, "commands", {}).values():
+        plain_metavars(sub)
+    return command
+
+
 def main() -> None:
-    app()
+    plain_metavars(typer.main.get_command(app))()
 
 
 if __name__ == "__main__":

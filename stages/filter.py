@@ -20,6 +20,7 @@ from tqdm import tqdm
 from pipeline.core.devices import default_workers
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import config_from_params, option_or_param, param
+from pipeline.core.paths import relative_to_root
 from pipeline.grasps.store import read_grasps, write_grasps
 from pipeline.grasps.table import select_rows
 from pipeline.hands.store import require_hands
@@ -50,7 +51,7 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
                       help="also require the object within max_drift of its start "
                            "[params: filter.dataset_mode]")] = None,
                   ) -> None:
-    """The ``filter`` stage: simulate every grasp (pybullet) and mark the stable ones."""
+    """The filter stage (DVC): simulate every grasp (pybullet) and mark the stable ones."""
     t0 = time.perf_counter()
     root, params = context()
     src = user_path(grasps, root) if grasps is not None else param(params, "filter.input",
@@ -91,8 +92,9 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     assets = PhysicsAssets(hands_store, objects_store, param(params, "hands.dir", Path, root=root),
                            root, param(params, "filter.cache", Path, root=root),
                            param(params, "filter.hull_vertices", int, root=root))
+    source = relative_to_root(src, root)       # the metadata names no machine's absolute path
     selection = {"hand": hand, "object": object_id, "limit": limit, "dataset_mode": ds_mode,
-                 "source": str(src)}
+                 "source": source}
     bar = tqdm(unit="grasp", desc="filter", disable=not stderr_is_tty(), dynamic_ncols=True)
 
     def on_start(to_test: int, resumed: int, units_resumed: int) -> None:
@@ -116,7 +118,7 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
                                                          "frames", "hands")}
     extra["filter"] = {"protocol": asdict(protocol), "protocol_hash": protocol.digest(),
                        "simulator": simulator_name(), "dataset_mode": ds_mode,
-                       "push_order": list(PUSH_ORDER), "input": str(src), "selection": selection}
+                       "push_order": list(PUSH_ORDER), "input": source, "selection": selection}
     write_grasps(result, dst, meta["hands"], extra=extra)
     finish(dst)
 

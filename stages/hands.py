@@ -111,7 +111,7 @@ def build(hands_dir: DirOpt = None,
               help="points per token link [params: hands.n_points]")] = None,
           seed: Annotated[Optional[int], typer.Option(help="sampling seed [params: seed]")] = None,
           ) -> None:
-    """The ``hands`` stage: every hand folder → one Zarr store + a Parquet manifest."""
+    """The hands stage (DVC): every hand folder → one Zarr store + a Parquet manifest."""
     root, params = context()
     d = resolve_path(hands_dir, params, "hands.dir", root)
     store = resolve_path(out, params, "hands.store", root)

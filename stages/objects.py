@@ -28,7 +28,7 @@ DirOpt = Annotated[Optional[Path], typer.Option("--dir",
 @app.command("list")
 @reports_errors
 def list_objects(objects_dir: DirOpt = None) -> None:
-    """List object folders (``<dataset>/<name>/``) and the mesh each uses."""
+    """List object folders (<dataset>/<name>/) and the mesh each uses."""
     root, params = context()
     for src in discover_objects(resolve_path(objects_dir, params, "objects.dir", root)):
         echo(f"{src.object_id:32s} {src.mesh_ref}  scale {src.scale[0]:g}")
@@ -46,7 +46,7 @@ def build(objects_dir: DirOpt = None,
               help="kg/m³ [params: objects.density]")] = None,
           seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
           ) -> None:
-    """The ``objects`` stage: every object → surface sample, SDF grid, mass, convex parts."""
+    """The objects stage (DVC): every object → surface sample, SDF grid, mass, convex parts."""
     root, params = context()
     d = resolve_path(objects_dir, params, "objects.dir", root)
     store = resolve_path(out, params, "objects.store", root)

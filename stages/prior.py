@@ -36,7 +36,7 @@ def prior(hand: Annotated[Optional[list[str]], typer.Option(
               help="auto | cpu | cuda [params: prior.device]")] = None,
           force: Annotated[bool, typer.Option(help="recompute even if up to date")] = False,
           ) -> None:
-    """The ``prior`` stage: FK samples of each hand's configuration space (no grasp labels)."""
+    """The prior stage (DVC): FK samples of each hand's configuration space (no grasp labels)."""
     root, params = context()
     store_p = resolve_path(store, params, "hands.store", root)
     out_d = resolve_path(out, params, "prior.dir", root)

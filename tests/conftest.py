@@ -1,28 +1,27 @@
-"""Shared test fixtures: where the real hand assets live (``../shared`` next to the repository)."""
+"""Shared test fixtures and the ``shared`` marker's skip (see ``shared_assets.py``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+from shared_assets import SHARED_DIR, SKIP_REASON, shared_available, shared_hand_dir
 
-SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
-HANDS_DIR = SHARED_DIR / "assets" / "hands"
-_SKIP_REASON = "../shared is absent: real hand assets not available"
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Tests marked ``shared`` skip with a reason when ``../shared`` is absent."""
+    if shared_available():
+        return
+    skip = pytest.mark.skip(reason=SKIP_REASON)
+    for item in items:
+        if "shared" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     """``../shared`` relative to the repository root (may not exist)."""
     return SHARED_DIR
-
-
-def shared_hand_dir(name: str) -> Path:
-    """Folder of real hand ``name`` under ``../shared/assets/hands``; skips the test if absent."""
-    d = HANDS_DIR / name
-    if not d.is_dir():
-        pytest.skip(_SKIP_REASON)
-    return d
 
 
 @pytest.fixture(scope="session")

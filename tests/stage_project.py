@@ -7,19 +7,9 @@ import os
 import shutil
 from pathlib import Path
 
-from typer.testing import CliRunner
-
-from stages.cli import app
+from cli import assert_ok, run
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def run(*args: str):
-    return CliRunner().invoke(app, list(args))
-
-
-def assert_ok(result) -> None:
-    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
 
 
 def build_project(root: Path, *, params: str, hands: list[str], objects: list[str],

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from cli_assertions import assert_one_error
-from stage_project import REPO, build_project, run
-from stage_project import assert_ok as _ok
+from cli import assert_ok as _ok
+from cli import assert_one_error, run
+from stage_project import REPO, build_project
 
 from pipeline.grasps.store import validate_grasps
 from pipeline.hands.generator import preset, remove_finger, write_hand

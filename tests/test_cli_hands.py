@@ -14,17 +14,14 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 import zarr
-from cli_assertions import assert_one_error
+from cli import assert_ok, assert_one_error, run
 from lxml import etree
-from typer.testing import CliRunner
+from shared_assets import SHARED_HANDS, needs_shared
 
 from pipeline.hands.store import open_hands_store
-from stages.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-HANDS = SHARED / "assets" / "hands"
-needs_shared = pytest.mark.skipif(not SHARED.exists(), reason="../shared is absent")
+HANDS = SHARED_HANDS
 
 N_POINTS = "64"
 
@@ -40,14 +37,6 @@ def project(tmp_path, monkeypatch) -> Path:
     monkeypatch.delenv("SOMO_ROOT", raising=False)
     monkeypatch.chdir(root)
     return root
-
-
-def run(*args: str):
-    return CliRunner().invoke(app, list(args))
-
-
-def assert_ok(result) -> None:
-    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
 
 
 def write_urdf(folder: Path, body: str, name: str = "hand.urdf",

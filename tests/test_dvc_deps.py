@@ -10,7 +10,6 @@ import re
 
 import typer
 import yaml
-
 from import_graph import ROOT, closure, module_files
 
 SOMO = "somo-data"

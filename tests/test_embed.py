@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from stage_project import REPO, assert_ok, build_project, run
+from cli import assert_ok, run
+from stage_project import REPO, build_project
 
 from pipeline.shape.checkpoint import load_encoder, save_checkpoint
 from pipeline.shape.embedding import (
@@ -24,8 +25,8 @@ from pipeline.shape.embedding import (
     partial_cloud,
     partial_directions,
 )
-from pipeline.shape.encoder import ShapeVAE, preset
 from pipeline.shape.embedding_store import read_hand_embedding, read_object_embedding
+from pipeline.shape.encoder import ShapeVAE, preset
 
 
 def _write_encoder(path: Path, seed: int) -> str:

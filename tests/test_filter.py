@@ -25,9 +25,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from cli_assertions import assert_one_error
-from stage_project import REPO, build_project, run
-from stage_project import assert_ok as _ok
+from cli import assert_ok as _ok
+from cli import assert_one_error, run
+from shared_assets import SHARED_HANDS, needs_shared
+from stage_project import REPO, build_project
 
 from pipeline.grasps.store import write_grasps
 from pipeline.grasps.table import grasp_table, hand_meta
@@ -49,7 +50,6 @@ from pipeline.physics.closing_targets import (
 from pipeline.physics.stability import Protocol, StabilityWorld
 from schemas.grasps import FILTER_COLUMN_NAMES
 
-SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
 JAW = "gen_parallel_jaw"
 BOX = "somo+box_4cm"
 # jaw geometry (pipeline/hands/generator.py parallel_jaw preset): the pads' inner faces are at
@@ -376,7 +376,7 @@ def _filter_every_hand(root: Path, monkeypatch) -> None:
         assert np.isfinite(q_set).all()
 
 
-@pytest.mark.skipif(not SHARED_HANDS.exists(), reason="../shared/assets/hands is absent")
+@needs_shared
 def test_every_shared_hand_runs(tmp_path, monkeypatch):
     hands = {p.name: p for p in sorted(SHARED_HANDS.iterdir()) if p.is_dir()}
     assert len(hands) >= 8

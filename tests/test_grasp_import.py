@@ -1,5 +1,5 @@
 """CMap-era grasp import / export (``stages/grasps.py``, ``pipeline/grasps/cmap_formats.py``,
-``schemas/grasps.py``) through a local typer app built from the stage functions.
+``schemas/grasps.py``) through the CLI (``tests/cli.py``).
 
 Fixtures are tiny ``{'info', 'metadata'}`` torch files written here in each of the three layouts
 (GenDexGrasp CMapDataset 4-tuples with rot6d, D(R,O) CMapDataset_filtered 3-tuples with Euler XYZ,
@@ -26,17 +26,17 @@ import pyarrow.parquet as pq
 import pytest
 import pytorch_kinematics as pk
 import torch
-import typer
 import yaml
-from cli_assertions import assert_one_error as _assert_one_error
+from cli import assert_ok, run
+from cli import assert_one_error as _assert_one_error
 from reference_urdf import original_urdf_fixed
 from scipy.spatial.transform import Rotation
-from typer.testing import CliRunner
+from shared_assets import SHARED_HANDS, needs_shared, require_shared
 
 from pipeline.geometry import rotations as rt
 from pipeline.grasps import cmap_formats as cf
-from pipeline.grasps.store import read_grasps, read_rejects
 from pipeline.grasps import cmap_import
+from pipeline.grasps.store import read_grasps, read_rejects
 from pipeline.grasps.torch_file import TorchFile
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
@@ -44,11 +44,8 @@ from pipeline.hands.record import compute_hand_record
 from pipeline.hands.store import read_hand, write_hands
 from pipeline.store.zarr_groups import raw_chunk_writer
 from schemas.grasps import META_KEY
-from stages import grasps as stage
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_HANDS = REPO.parent / "shared" / "assets" / "hands"
-needs_shared = pytest.mark.skipif(not SHARED_HANDS.is_dir(), reason="../shared is absent")
 
 HANDS = ["cmap_allegro", "cmap_barrett", "cmap_ezgripper", "cmap_robotiq_3finger",
          "cmap_shadowhand"]
@@ -63,26 +60,6 @@ TOL_T = 1e-5      # m
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def make_app() -> typer.Typer:
-    app = typer.Typer(no_args_is_help=True)
-    app.command("import")(stage.import_grasps)
-    app.command("export")(stage.export_grasps)
-    app.add_typer(stage.app, name="grasps")
-    return app
-
-
-APP = make_app()
-
-
-def run(*args: str):
-    return CliRunner().invoke(APP, [str(a) for a in args])
-
-
-def assert_ok(result) -> str:
-    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
-    return result.stdout
 
 
 def assert_one_error(result, name: str) -> str:
@@ -151,8 +128,7 @@ def _project(tmp: Path, hand_dirs: list[Path]) -> Path:
 
 @pytest.fixture(scope="module")
 def real_project(tmp_path_factory) -> Path:
-    if not SHARED_HANDS.is_dir():
-        pytest.skip("../shared is absent")
+    require_shared()
     return _project(tmp_path_factory.mktemp("real"), [SHARED_HANDS / h for h in HANDS])
 
 

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from typer.testing import CliRunner
+from cli import run
+from shared_assets import SHARED_OBJECTS, needs_shared
 
 from pipeline.core.errors import InputError
 from pipeline.objects.decomposition import DecompositionParams, decompose
@@ -23,9 +24,7 @@ from pipeline.objects.store import open_objects_store
 from pipeline.objects.store import read_object as read_stored
 
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "assets" / "objects"
-needs_shared = pytest.mark.skipif(not SHARED.is_dir(), reason="../shared is absent: real object "
-                                                             "meshes not available")
+SHARED = SHARED_OBJECTS
 
 
 def _folder(tmp_path: Path, name: str, mesh: trimesh.Trimesh, dataset: str = "test") -> Path:
@@ -141,8 +140,7 @@ def test_store_round_trip_and_cli(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     _folder(tmp_path / "data" / "objects", "box_4cm", default_objects()["box_4cm"](), "somo")
     _folder(tmp_path / "data" / "objects", "sphere_4cm", default_objects()["sphere_4cm"](), "somo")
-    from stages.cli import app
-    r = CliRunner().invoke(app, ["objects", "build", "--n-points", "2048"])
+    r = run("objects", "build", "--n-points", "2048")
     assert r.exit_code == 0, r.output
     ids = open_objects_store(tmp_path / "artifacts" / "objects.zarr")
     assert ids == ["somo+box_4cm", "somo+sphere_4cm"]
@@ -157,7 +155,7 @@ def test_store_round_trip_and_cli(tmp_path, monkeypatch):
     # bad input: an object folder without a mesh → exit 2, one line, nothing half-written
     (tmp_path / "data" / "objects" / "somo" / "empty").mkdir()
     before = sorted(p.name for p in (tmp_path / "artifacts").iterdir())
-    r = CliRunner().invoke(app, ["objects", "build"])
+    r = run("objects", "build")
     assert r.exit_code == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and "empty" in lines[0]

@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from cli import run
 from safetensors.torch import save_file
-from typer.testing import CliRunner
 
 from pipeline.core.errors import InputError
 from pipeline.shape.checkpoint import (
@@ -256,9 +256,8 @@ def test_a_triposg_layout_checkpoint_round_trips_through_encoder_load(tmp_path):
         assert torch.equal(loaded.encode(x, seed=0).mean, src.encode(x, seed=0).mean)
         assert torch.equal(loaded.encode(x, seed=0).logvar, src.encode(x, seed=0).logvar)
     # the CLI writes an encoder-only project checkpoint with the same digest and outputs
-    from stages.cli import app
     out = tmp_path / "encoder.safetensors"
-    r = CliRunner().invoke(app, ["encoder", "load", str(path), "--out", str(out)])
+    r = run("encoder", "load", path, "--out", out)
     assert r.exit_code == 0, r.output
     again, digest2 = load_encoder(out)
     assert digest2 == digest
@@ -278,8 +277,7 @@ def test_a_triposg_layout_checkpoint_round_trips_through_encoder_load(tmp_path):
     save_file({k: v.contiguous() for k, v in sd.items()}, str(bad))
     with pytest.raises(InputError, match="missing"):
         load_encoder(bad, heads=4)
-    r = CliRunner().invoke(app, ["encoder", "load", str(bad), "--heads", "4", "--out",
-                                 str(tmp_path / "x.safetensors")])
+    r = run("encoder", "load", bad, "--heads", "4", "--out", tmp_path / "x.safetensors")
     assert r.exit_code == 2 and r.output.strip().startswith("error:")
     assert not (tmp_path / "x.safetensors").exists()
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from shared_assets import SHARED_HANDS, needs_shared
 
 from pipeline.core.errors import (
     HandFolderError,
@@ -29,9 +30,7 @@ from pipeline.hands.model import load_hand
 from pipeline.hands.record import compute_hand_record
 from pipeline.hands.urdf import origin_matrix, parse_urdf
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-HANDS = SHARED / "assets" / "hands"
-needs_shared = pytest.mark.skipif(not SHARED.exists(), reason="../shared is absent")
+HANDS = SHARED_HANDS
 
 CMAP_HANDS = ["cmap_allegro", "cmap_barrett", "cmap_ezgripper", "cmap_robotiq_3finger",
               "cmap_shadowhand"]

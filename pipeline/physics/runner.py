@@ -95,12 +95,28 @@ def _signal_name(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _worker_main(slot: int, protocol: dict, inbox, outbox, current, log_path: str) -> None:
-    """Worker loop: build/keep one world, simulate each unit's rows, report every row."""
-    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-    os.dup2(fd, 1)          # pybullet's C-level chatter (stdout and stderr)
+def redirect_native_output(path: str | Path) -> tuple[int, int]:
+    """Point file descriptors 1 and 2 (what pybullet's C code prints to: ``argv[0]=``,
+    ``processing …``) at ``path`` (appended); returns the previous descriptors (duplicates)
+    for :func:`restore_native_output`."""
+    saved = os.dup(1), os.dup(2)
+    fd = os.open(str(path), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
     os.dup2(fd, 2)
     os.close(fd)
+    return saved
+
+
+def restore_native_output(saved: tuple[int, int]) -> None:
+    """Undo :func:`redirect_native_output`."""
+    for target, fd in zip((1, 2), saved):
+        os.dup2(fd, target)
+        os.close(fd)
+
+
+def _worker_main(slot: int, protocol: dict, inbox, outbox, current, log_path: str) -> None:
+    """Worker loop: build/keep one world, simulate each unit's rows, report every row."""
+    redirect_native_output(log_path)    # pybullet's C-level chatter (stdout and stderr)
     from pipeline.physics.stability import Protocol, StabilityWorld
 
     proto = Protocol(**protocol)

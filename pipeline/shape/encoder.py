@@ -123,6 +123,7 @@ class FrequencyEmbedding(nn.Module):
         self.register_buffer("frequencies", f, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., 3) unit-ball coordinates → (..., 3 + 6F) embedding (F = num_freqs)."""
         e = (x[..., :, None] * self.frequencies).flatten(-2)   # index = c·F + k
         return torch.cat([x, e.sin(), e.cos()], dim=-1)
 
@@ -131,6 +132,7 @@ class FP32LayerNorm(nn.LayerNorm):
     """LayerNorm computed in float32 and cast back (TripoSG's block norms)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., d) any float dtype → (..., d), same dtype (normalised in float32)."""
         return F.layer_norm(x.float(), self.normalized_shape,
                             None if self.weight is None else self.weight.float(),
                             None if self.bias is None else self.bias.float(),
@@ -155,6 +157,8 @@ class Attention(nn.Module):
             self.norm_cross = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (B, N, d) queries; context: (B, M, d) keys/values (cross-attention only, else
+        None) → (B, N, d)."""
         B, N, d = x.shape
         H, hd = self.heads, self.head_dim
         if self.cross:
@@ -181,6 +185,7 @@ class GELUProjection(nn.Module):
         self.proj = nn.Linear(dim_in, dim_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., dim_in) → (..., dim_out)."""
         return F.gelu(self.proj(x))
 
 
@@ -193,6 +198,7 @@ class FeedForward(nn.Module):
                                   nn.Linear(mult * dim, dim)])
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., d) → (..., d)."""
         for m in self.net:
             x = m(x)
         return x
@@ -215,6 +221,8 @@ class TransformerBlock(nn.Module):
         self.ff = FeedForward(dim)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (B, N, d); context: (B, M, d) for a cross-attention block, else None →
+        (B, N, d)."""
         if self.cross:
             x = x + self.attn2(self.norm2(x), context)
         else:
@@ -238,6 +246,8 @@ class TripoSGEncoder(nn.Module):
         return self.proj_in(torch.cat([self.embedder(x[..., :3]), x[..., 3:6]], dim=-1))
 
     def forward(self, points: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        """points: (B, N, 6) xyz + normal, unit-ball frame; queries: (B, M, 6) (a subset of the
+        points) → (B, M, width) features, one per query."""
         kv = self._tokens(points)
         h = self.blocks[0](self._tokens(queries), kv)
         for blk in self.blocks[1:]:
@@ -266,6 +276,8 @@ class TripoSGDecoder(nn.Module):
         return h
 
     def query(self, kv: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+        """kv: (B, M, w) from :meth:`context`; xyz: (B, Q, 3) unit-ball query points →
+        (B, Q) raw field values (the SDF before truncation)."""
         q = self.blocks[-1](self.proj_query(self.embedder(xyz)), kv)
         return self.proj_out(self.norm_out(q))[..., 0]
 

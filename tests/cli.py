@@ -1,8 +1,23 @@
-"""Test helper: what a bad-input CLI run must look like."""
+"""Test helper: run the ``somo-data`` CLI in-process and check what a run must look like."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+from typer.testing import CliRunner
+
+from stages.cli import app
+
+
+def run(*args):
+    """``somo-data ARGS…`` in this process (arguments may be paths or numbers)."""
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def assert_ok(result) -> str:
+    """Exit 0; returns stdout."""
+    assert result.exit_code == 0, (result.exit_code, result.output, result.exception)
+    return result.stdout
 
 
 def assert_one_error(result, names: Path | str, *, require_fix: bool = False) -> str:
