@@ -183,6 +183,36 @@ def test_result_does_not_depend_on_history(in_project):
         w.close()
 
 
+def test_friction_is_the_combined_coefficient_at_a_contact(in_project):
+    """``friction`` is what a hand–object contact gets (D(R,O)'s 3.0, PhysX averaging), not what
+    each body gets: Bullet multiplies the two, so each body has sqrt(friction). The jaw holds
+    the 32 g box by friction alone against pushes along its faces: 6.4 N (push_scale 200)
+    needs μ between 3 and 9 (measured: held at 3.84 N with μ = 3, lost at 6.4 N; held to 14 N
+    with μ = 9). With the per-body coefficient set to ``friction`` — the old behaviour — the
+    contact got μ = 9 and this grasp was held at friction 3."""
+    from pipeline.core.errors import ParamsError
+    from pipeline.core.params import config_from_params
+    from pipeline.physics.stability import body_friction
+
+    assert body_friction(3.0) ** 2 == pytest.approx(3.0)
+    cases = [(Q_HOLD, -0.0005), (Q_HOLD, 0.0), (Q_HOLD, 0.0005)]
+    ph, body, cache, outer, inner, T = jaw_world_inputs(in_project, cases)
+    obj_file = write_parts_obj(body, cache)
+    disp = {}
+    for mu in (3.0, 9.0):
+        w = StabilityWorld(Protocol(friction=mu, push_scale=200.0), ph, body, obj_file)
+        try:
+            disp[mu] = [w.test(outer[i], inner[i], np.linalg.inv(T[i])).displacement
+                        for i in range(len(cases))]
+        finally:
+            w.close()
+    assert all(d > 0.1 for d in disp[3.0]), disp        # slips at the μ = 3 it asks for
+    assert all(d < 0.002 for d in disp[9.0]), disp      # held at μ = 9 (the old μ at 3)
+    # the engine clamps the combined coefficient at 10: more is refused, not silently capped
+    with pytest.raises(ParamsError, match="friction"):
+        config_from_params(Protocol, {"p": {"friction": 12.0}}, "p", root=in_project)
+
+
 # --------------------------------------------------------------------------- resume, crashes
 
 

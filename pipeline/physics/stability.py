@@ -8,8 +8,13 @@ Protocol (``../shared/reference/stability_protocol.md``; every number is a field
    hand loaded as one fixed-base body per branch of its root (exact, and 1.5× faster:
    :func:`pipeline.physics.assets.weld_branches`); the
    object — the objects stage's convex decomposition, mass and inertia from its density — is
-   placed at ``inv(T_root)``, i.e. the grasp's relative pose. Friction ``friction`` on every hand
-   link and on the object, no restitution, no rolling/spinning friction.
+   placed at ``inv(T_root)``, i.e. the grasp's relative pose. ``friction`` is the **combined**
+   Coulomb coefficient at a hand–object contact (D(R,O)'s 3.0 in Isaac Gym, where PhysX averages
+   the two materials' coefficients): Bullet *multiplies* the two bodies' lateral frictions
+   (``btManifoldResult::calculateCombinedFriction``, clamped to 10), so every hand link and the
+   object get ``sqrt(friction)`` (:func:`body_friction`). No restitution (Bullet multiplies the
+   two restitutions: 0 either way), no rolling/spinning friction (Bullet combines those as
+   ``r₀·μ₁ + r₁·μ₀``: 0 with both rolling coefficients 0, whatever μ).
 2. **Closing.** For each joint, the sign of its motion that moves its links' surface points
    into the object (:func:`pipeline.physics.closing_targets.closing_signs`, geometry only, no per-hand table);
    joints whose motion is mostly tangential (mean cosine below ``closing_min_cos``) have no closing
@@ -36,9 +41,10 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +54,8 @@ from pipeline.physics.bodies import ObjectBody, PhysicsHand
 PUSH_ORDER = ("+x", "+y", "+z", "-x", "-y", "-z")
 _PUSH_DIRS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
                       dtype=np.float64)
-PROTOCOL_VERSION = 2      # bump when the simulation code changes what a test computes
+PROTOCOL_VERSION = 3      # bump when the simulation code changes what a test computes
+MAX_COMBINED_FRICTION = 10.0   # Bullet clamps μ₀·μ₁ to this
 CLEARANCE_MARGIN = 0.02   # m added to hand reach + object radius (collision margins, safety)
 _HAND_GROUP, _OBJECT_GROUP = 1, 2    # pybullet collision filter groups
 
@@ -60,7 +67,7 @@ class Protocol:
     dt: float = 0.01                  # s per step (D(R,O): 1/100)
     substeps: int = 2                 # physics substeps per step (D(R,O): 2)
     solver_iterations: int = 10       # constraint-solver iterations per substep
-    friction: float = 3.0             # lateral friction, hand and object
+    friction: float = 3.0             # combined hand–object Coulomb friction (per body: sqrt)
     grasp_time: float = 1.0           # s, closing phase
     push_time: float = 1.0            # s per push direction
     push_scale: float = 0.5           # push force = push_scale × object mass (N)
@@ -78,19 +85,24 @@ class Protocol:
     max_drift: float = 0.05           # m, dataset mode: end − initial ≤ this as well
     early_exit: bool = True           # stop once the object has left the hand's reach for good
 
-    @classmethod
-    def from_dict(cls, d: dict) -> Protocol:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise KeyError(unknown)
-        return cls(**{k: type(getattr(cls(), k))(v) for k, v in d.items()})
+    def check(self) -> None:
+        """ValueError for values the engine cannot honour (``config_from_params`` reports it)."""
+        if not 0.0 <= self.friction <= MAX_COMBINED_FRICTION:
+            raise ValueError(f"friction = {self.friction} must lie in [0, "
+                             f"{MAX_COMBINED_FRICTION:g}] (Bullet clamps the combined "
+                             "coefficient there)")
 
     def digest(self) -> str:
         """sha256 (16 hex) of every parameter + :data:`PROTOCOL_VERSION` + the simulator version."""
         blob = json.dumps({"protocol": asdict(self), "version": PROTOCOL_VERSION,
                            "simulator": simulator_name()}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def body_friction(combined: float) -> float:
+    """The lateral friction to give each of the two bodies of a contact so that Bullet's
+    combined coefficient (their product) is ``combined``."""
+    return math.sqrt(combined)
 
 
 def simulator_name() -> str:
@@ -192,7 +204,7 @@ class StabilityWorld:
                                          velocityGains=[protocol.velocity_gain] * len(pos))))
         for b in self.bodies:
             for li in range(-1, c.getNumJoints(b)):
-                c.changeDynamics(b, li, lateralFriction=protocol.friction,
+                c.changeDynamics(b, li, lateralFriction=body_friction(protocol.friction),
                                  spinningFriction=0.0, rollingFriction=0.0, restitution=0.0)
                 # hand bodies touch the object only, never each other (no self-collision)
                 c.setCollisionFilterGroupMask(b, li, _HAND_GROUP, _OBJECT_GROUP)
@@ -207,7 +219,8 @@ class StabilityWorld:
         self._object_args = dict(baseMass=obj.mass, baseCollisionShapeIndex=shapes,
                                  baseInertialFramePosition=obj.com.tolist(),
                                  baseInertialFrameOrientation=_quat_xyzw(obj.inertia_rotation))
-        self._object_dynamics = dict(lateralFriction=protocol.friction, spinningFriction=0.0,
+        self._object_dynamics = dict(lateralFriction=body_friction(protocol.friction),
+                                     spinningFriction=0.0,
                                      rollingFriction=0.0, restitution=0.0,
                                      linearDamping=protocol.object_damping,
                                      angularDamping=protocol.object_damping,
