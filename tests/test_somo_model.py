@@ -1,0 +1,326 @@
+"""The SOMO denoiser, DDPM/DDIM schedule and classifier-free guidance (``pipeline/somo``).
+
+Known answers: AdaLN-Zero blocks are the identity at initialisation; padding, link permutation
+and an unconditional example's object tokens change nothing they must not; DDIM with the true
+noise recovers x0; the DDIM σ at η = 1 is the DDPM posterior variance; guidance at s = 0 / 1 is
+the unconditional / conditional pass; the parameter count matches a formula written out here.
+Models whose zero-initialised layers matter are randomised first so the checks are not vacuous.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from pipeline.core.errors import InputError
+from pipeline.somo.config import PRESETS, DenoiserConfig, DiffusionConfig, preset
+from pipeline.somo.denoiser import SomoDenoiser, count_parameters
+from pipeline.somo.guidance import guided_noise, sample_ddim
+from pipeline.somo.schedule import DDPMSchedule
+
+PAPER_PARAMETERS = 23.80e6          # SOMO Table 3 / §4.3
+
+
+def randomised(cfg: DenoiserConfig, seed: int = 0) -> SomoDenoiser:
+    """A denoiser whose zero-initialised layers (AdaLN modulations, head outputs) are drawn
+    from N(0, 0.1²), so every branch and the condition contribute."""
+    torch.manual_seed(seed)
+    model = SomoDenoiser(cfg)
+    for p in model.parameters():
+        if not p.abs().sum():
+            nn.init.normal_(p, std=0.1)
+    return model.eval()
+
+
+def inputs(lengths: list[int], P: int = 8, seed: int = 0, cfg: DenoiserConfig = PRESETS["cpu"]):
+    """A padded batch of hands with the given link counts: pose (B, L, 6), link latent
+    (B, L, C_l), mask (B, L), t (B,), object tokens (B, P, C_o). Padded entries hold junk."""
+    g = torch.Generator().manual_seed(seed)
+    B, L = len(lengths), max(lengths)
+    mask = torch.arange(L)[None] < torch.tensor(lengths)[:, None]
+    pose = torch.randn(B, L, 6, generator=g)
+    latent = torch.randn(B, L, cfg.link_latent, generator=g)
+    pose[~mask] = 1e3
+    latent[~mask] = float("nan")
+    t = torch.randint(0, 1000, (B,), generator=g)
+    obj = torch.randn(B, P, cfg.object_latent, generator=g)
+    return pose, latent, mask, t, obj
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """These small batches run fastest on one thread (more threads only add synchronisation;
+    on a busy 2-core machine up to 100× slower)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def model() -> SomoDenoiser:
+    return randomised(preset("cpu"))
+
+
+# ---------------------------------------------------------------- configuration
+
+def test_config_round_trip_presets_and_validation():
+    for cfg in PRESETS.values():
+        assert DenoiserConfig.from_dict(cfg.to_dict()) == cfg
+    assert PRESETS["paper"].width == 384 and PRESETS["paper"].layers == 8
+    assert PRESETS["paper"].link_latent == 64 and PRESETS["paper"].d_link == 128
+    assert preset("cpu", layers=2).layers == 2
+    d = DiffusionConfig()
+    assert DiffusionConfig.from_dict(d.to_dict()) == d
+    assert (d.train_steps, d.beta_start, d.beta_end) == (1000, 1e-4, 0.02)
+    for bad in (lambda: preset("huge"), lambda: DenoiserConfig(width=130, heads=4),
+                lambda: DenoiserConfig(layers=0), lambda: DenoiserConfig(mlp_ratio=float("nan")),
+                lambda: DenoiserConfig.from_dict({"depth": 3}),
+                lambda: DiffusionConfig(beta_start=0.1, beta_end=0.01),
+                lambda: DiffusionConfig(schedule="cosine")):
+        with pytest.raises(InputError):
+            bad()
+
+
+def _expected_parameters(c: DenoiserConfig) -> int:
+    """The architecture's trainable parameters, written out layer by layer."""
+    d, h = c.width, c.ffn_hidden
+
+    def lin(i: int, o: int) -> int:                                 # weight + bias
+        return i * o + o
+
+    block = (lin(d, 3 * d) + lin(d, d)                               # self-attention
+             + lin(d, d) + lin(d, 2 * d) + lin(d, d)                 # cross-attention
+             + lin(d, h) + lin(h, d)                                 # FFN
+             + lin(d, 9 * d))                                        # AdaLN-Zero modulation
+    return (lin(c.link_latent, c.d_link) + lin(c.d_link, c.d_link)   # φ_link
+            + lin(c.pose_dim + c.d_link, d) + lin(c.object_latent, d)
+            + lin(c.time_embed, d) + lin(d, d)                       # timestep MLP
+            + c.layers * block
+            + lin(d, 2 * d)                                          # final AdaLN
+            + 2 * (lin(d, d) + lin(d, 3)))                           # two heads
+
+
+def test_parameter_counts():
+    counts = {}
+    for name, cfg in PRESETS.items():
+        with torch.device("meta"):
+            counts[name] = count_parameters(SomoDenoiser(cfg))
+        assert counts[name] == _expected_parameters(cfg)
+    print(f"\nSOMO denoiser trainable parameters: paper preset {counts['paper']:,} "
+          f"(paper: {PAPER_PARAMETERS / 1e6:.2f} M, {counts['paper'] / PAPER_PARAMETERS - 1:+.1%}),"
+          f" cpu preset {counts['cpu']:,}")
+    assert abs(counts["paper"] / PAPER_PARAMETERS - 1) < 0.15
+
+
+# ---------------------------------------------------------------- the denoiser
+
+def test_adaln_zero_blocks_are_identity_at_initialisation():
+    torch.manual_seed(0)
+    cfg = preset("cpu")
+    model = SomoDenoiser(cfg)
+    pose, latent, mask, t, obj = inputs([5, 3])
+    B, L = mask.shape
+    c = torch.randn(B, cfg.width)
+    x = torch.randn(B, L, cfg.width)
+    context = torch.randn(B, obj.shape[1], cfg.width)
+    for block in model.blocks:
+        assert not block.modulation.weight.any() and not block.modulation.bias.any()
+        gates = block.modulation(c).chunk(9, dim=-1)[2::3]
+        assert all(not g.any() for g in gates)
+        assert torch.equal(block(x, c, mask, context, torch.tensor([True, False])), x)
+    assert torch.equal(model(pose, latent, mask, t, obj), torch.zeros(B, L, 6))
+
+
+def test_padding_with_a_longer_hand_changes_nothing(model):
+    pose, latent, mask, t, obj = inputs([5, 11], seed=1)
+    alone = model(pose[:1, :5], latent[:1, :5], mask[:1, :5], t[:1], obj[:1])
+    padded = model(pose, latent, mask, t, obj)
+    assert alone.abs().mean() > 0.05                     # the model is not trivial
+    torch.testing.assert_close(padded[0, :5], alone[0], atol=1e-5, rtol=1e-5)
+    assert torch.equal(padded[0, 5:], torch.zeros(6, 6))
+    assert torch.isfinite(padded).all()
+
+
+def test_permuting_links_permutes_outputs(model):
+    pose, latent, mask, t, obj = inputs([9, 9], seed=2)
+    perm = torch.randperm(9, generator=torch.Generator().manual_seed(3))
+    out = model(pose, latent, mask, t, obj)
+    out_perm = model(pose[:, perm], latent[:, perm], mask[:, perm], t, obj)
+    torch.testing.assert_close(out_perm, out[:, perm], atol=1e-5, rtol=1e-5)
+    assert (out[:, perm] - out).abs().max() > 0.01       # the links are distinguishable
+
+
+def test_unconditional_output_ignores_object_tokens(model):
+    pose, latent, mask, t, obj = inputs([6, 6], seed=4)
+    cond = torch.tensor([False, True])
+    out = model(pose, latent, mask, t, obj, cond)
+    other = obj.clone()
+    other[0] = torch.randn_like(other[0]) * 100
+    other[0, 0, 0] = float("nan")
+    other[1] = torch.randn_like(other[1])
+    out_other = model(pose, latent, mask, t, other, cond)
+    assert torch.equal(out_other[0], out[0])                      # exactly
+    assert (out_other[1] - out[1]).abs().max() > 1e-3             # the condition does matter
+    uncond = model(pose[:1], latent[:1], mask[:1], t[:1], obj[:1], torch.tensor([False]))
+    assert torch.equal(uncond, model(pose[:1], latent[:1], mask[:1], t[:1], None))
+    with pytest.raises(InputError):
+        model(pose, latent, mask, t, None, cond)
+
+
+def test_bad_denoiser_inputs_raise(model):
+    pose, latent, mask, t, obj = inputs([4, 2])
+    with pytest.raises(InputError):
+        model(pose[:, :3], latent, mask, t, obj)
+    with pytest.raises(InputError):
+        model(pose, latent, torch.zeros_like(mask), t, obj)     # a hand without links
+    with pytest.raises(InputError):
+        model(pose, latent, mask, t, obj[..., :64])              # s_O missing
+
+
+def test_cpu_preset_overfits_a_tiny_pose_set():
+    torch.manual_seed(0)
+    cfg = preset("cpu")
+    model = SomoDenoiser(cfg)
+    schedule = DDPMSchedule()
+    g = torch.Generator().manual_seed(5)
+    x0 = torch.randn(2, 5, 6, generator=g)
+    latent = torch.randn(2, 5, cfg.link_latent, generator=g)
+    obj = torch.randn(2, 8, cfg.object_latent, generator=g)
+    mask = torch.ones(2, 5, dtype=torch.bool)
+    t_fixed = torch.tensor([50, 200, 500, 800])
+
+    def rows(x: torch.Tensor) -> torch.Tensor:                      # each example at each t
+        return x.repeat_interleave(len(t_fixed), dim=0)
+
+    t = t_fixed.repeat(2)
+    eval_noise = torch.randn(8, 5, 6, generator=g)
+
+    def loss(noise: torch.Tensor) -> torch.Tensor:
+        x_t = schedule.q_sample(rows(x0), t, noise)
+        return ((model(x_t, rows(latent), rows(mask), t, rows(obj)) - noise) ** 2).mean()
+
+    with torch.no_grad():
+        before = loss(eval_noise).item()
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    for _ in range(200):
+        opt.zero_grad()
+        loss(torch.randn(8, 5, 6, generator=g)).backward()
+        opt.step()
+    with torch.no_grad():
+        after = loss(eval_noise).item()
+    print(f"\noverfit: denoising loss {before:.3f} → {after:.3f}")
+    assert after < before / 3
+
+
+# ---------------------------------------------------------------- the schedule
+
+def test_schedule_known_values():
+    s = DDPMSchedule()
+    assert s.alphas_cumprod.dtype == torch.float64
+    assert s.alphas_cumprod[0].item() == pytest.approx(1 - 1e-4, abs=1e-15)
+    assert s.alphas_cumprod[-1].item() == pytest.approx(4.0358e-5, rel=1e-4)   # DDPM linear
+    ts = s.ddim_timesteps(100)
+    assert ts.tolist()[:3] == [999, 989, 979] and ts.tolist()[-2:] == [10, 0]
+    assert len(ts) == 100 and bool((ts[1:] < ts[:-1]).all())
+    assert s.ddim_timesteps(1).tolist() == [999]
+    assert s.ddim_timesteps(1000).tolist() == list(range(999, -1, -1))
+
+
+def test_q_sample_is_equation_5():
+    s = DDPMSchedule()
+    x0 = torch.randn(3, 4, 6, dtype=torch.float64)
+    eps = torch.randn_like(x0)
+    t = torch.tensor([0, 400, 999])
+    ab = np.cumprod(1 - np.linspace(1e-4, 0.02, 1000))[t.numpy()]
+    expected = np.sqrt(ab)[:, None, None] * x0.numpy() + np.sqrt(1 - ab)[:, None, None] * eps.numpy()
+    np.testing.assert_allclose(s.q_sample(x0, t, eps).numpy(), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_ddim_with_the_true_noise_recovers_x0():
+    s = DDPMSchedule()
+    g = torch.Generator().manual_seed(6)
+    x0 = torch.randn(4, 7, 6, generator=g, dtype=torch.float64)
+    eps = torch.randn(4, 7, 6, generator=g, dtype=torch.float64)
+    for t in (0, 10, 500, 999):
+        tt = torch.full((4,), t)
+        x_t = s.q_sample(x0, tt, eps)
+        torch.testing.assert_close(s.predict_x0(x_t, eps, tt), x0, atol=1e-10, rtol=0)
+        torch.testing.assert_close(s.ddim_step(x_t, eps, t, -1, eta=0.0), x0, atol=1e-10, rtol=0)
+    for steps, eta in ((1, 0.0), (10, 0.0), (100, 0.0), (10, 1.0)):
+        ts = s.ddim_timesteps(steps).tolist()
+        x = s.q_sample(x0, torch.full((4,), ts[0]), eps)
+        for i, t in enumerate(ts):
+            ab = s.alphas_cumprod[t].item()
+            oracle = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)
+            x = s.ddim_step(x, oracle, t, ts[i + 1] if i + 1 < len(ts) else -1, eta, g)
+        torch.testing.assert_close(x, x0, atol=1e-8, rtol=0)
+
+
+def test_ddim_sigma_at_eta_1_is_the_ddpm_posterior_variance():
+    s = DDPMSchedule()
+    zero = torch.zeros(2, 3, 6, dtype=torch.float64)
+    for t in (1, 300, 999):
+        got = s.ddim_step(zero, zero, t, t - 1, 1.0, torch.Generator().manual_seed(7))
+        z = torch.randn(zero.shape, generator=torch.Generator().manual_seed(7),
+                        dtype=torch.float64)
+        ab, ab_prev, beta = (s.alphas_cumprod[t].item(), s.alphas_cumprod[t - 1].item(),
+                             s.betas[t].item())
+        torch.testing.assert_close(got, math.sqrt((1 - ab_prev) / (1 - ab) * beta) * z,
+                                   atol=1e-12, rtol=1e-10)
+
+
+def test_bad_schedule_arguments_raise():
+    s = DDPMSchedule()
+    x = torch.zeros(2, 3, 6)
+    for bad in (lambda: s.ddim_timesteps(0), lambda: s.ddim_timesteps(1001),
+                lambda: s.ddim_step(x, x, 10, 10, 0.0), lambda: s.ddim_step(x, x, 1000, 5, 0.0),
+                lambda: s.ddim_step(x, x, 10, 5, -0.5), lambda: s.ddim_step(x, x, 10, 5, math.nan),
+                lambda: s.q_sample(x, torch.tensor([0, 1000]), x),
+                lambda: s.q_sample(x, torch.tensor([0.0, 1.0]), x)):
+        with pytest.raises(InputError):
+            bad()
+
+
+# ---------------------------------------------------------------- guidance and sampling
+
+def test_guidance_is_equation_8_in_one_batched_forward(model):
+    pose, latent, mask, t, obj = inputs([5, 8, 3], seed=8)
+    B = mask.shape[0]
+    eps_u = model(pose, latent, mask, t, obj, torch.zeros(B, dtype=torch.bool))
+    eps_c = model(pose, latent, mask, t, obj, torch.ones(B, dtype=torch.bool))
+    assert (eps_c - eps_u).abs().max() > 1e-3
+    calls = []
+    hook = model.register_forward_hook(lambda m, a, o: calls.append(a[0].shape[0]))
+    try:
+        for s in (0.0, 1.0, 1.25, -0.5):
+            torch.testing.assert_close(guided_noise(model, pose, latent, mask, t, obj, s),
+                                       (1 - s) * eps_u + s * eps_c, atol=1e-5, rtol=1e-5)
+    finally:
+        hook.remove()
+    assert calls == [2 * B] * 4
+    with pytest.raises(InputError):
+        guided_noise(model, pose, latent, mask, t, obj, float("nan"))
+
+
+def test_sample_ddim_shapes_padding_and_determinism(model):
+    _, latent, mask, _, obj = inputs([4, 7], seed=9)
+
+    def run(o: torch.Tensor | None, **kw) -> torch.Tensor:
+        return sample_ddim(model, DDPMSchedule(), latent, mask, o, steps=4,
+                           generator=torch.Generator().manual_seed(10), **kw)
+
+    x = run(obj)
+    assert x.shape == (2, 7, 6) and torch.isfinite(x).all()
+    assert torch.equal(x[0, 4:], torch.zeros(3, 6)) and x[0, :4].abs().min() > 0
+    assert torch.equal(run(obj), x)
+    assert not torch.equal(run(obj, scale=0.0), x)
+    prior = run(None, eta=0.0)
+    assert prior.shape == (2, 7, 6) and torch.equal(prior[0, 4:], torch.zeros(3, 6))
+    for kw in ({"steps": 0}, {"scale": math.nan}, {"eta": 2.0}):
+        with pytest.raises(InputError):
+            sample_ddim(model, DDPMSchedule(), latent, mask, obj, **kw)
