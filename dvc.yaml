@@ -209,3 +209,68 @@ stages:
     outs:
       - artifacts/embed:
           persist: true
+
+  # SOMO: the denoiser trained on the stable grasps of the training objects (GT path) and on the
+  # FK samples of every hand (morphology-prior path); annotation-free hands only in the latter.
+  train:
+    cmd: somo-data train
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - artifacts/prior
+      - artifacts/embed
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/shape
+      - pipeline/somo
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/train.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - embed.dir
+      - prior.dir
+      - train
+    outs:
+      - artifacts/train/model.safetensors
+    plots:
+      - artifacts/train/losses.tsv:
+          x: step
+          y: [loss_gt, loss_prior]
+    metrics:
+      - artifacts/train/metrics.json
+
+  # Grasps of every hand on the evaluation objects (never trained on): DDIM + guidance + IK.
+  sample:
+    cmd: somo-data sample
+    deps:
+      - artifacts/train/model.safetensors
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - artifacts/embed
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/shape
+      - pipeline/somo
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/sample.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - embed.dir
+      - sample
+    outs:
+      - artifacts/sample/grasps.parquet

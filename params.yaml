@@ -112,4 +112,51 @@ embed:
   object_tokens: 64            # P patch tokens per object
   partial_views: 4             # one-side partial clouds per object (0 = none)
   partial_keep: 0.5            # fraction of the cloud each partial view keeps
+  object_subsets: 8            # more seeded point subsets per object (training augmentation)
   device: auto                 # auto (CUDA when present) | cpu | cuda
+
+train:                         # SOMO's denoiser (pipeline/somo/): GT path + morphology-prior path
+  out: artifacts/train/model.safetensors   # weights + configuration + digests of the inputs
+  losses: artifacts/train/losses.tsv       # loss per step (dvc plots)
+  metrics: artifacts/train/metrics.json    # final figures (dvc metrics)
+  resume_dir: .cache/train     # resume states of runs in progress (a killed run continues)
+  grasps: artifacts/filter/grasps.parquet  # its stable rows are the GT path ("" = prior only)
+  split_file: ""               # {"train": [...], "validate": [...]} by object id; "" = eval_objects
+  eval_objects:                # held out: never trained on, what sample / evaluate use
+    - somo+box_8cm
+    - somo+cylinder_12cm
+    - somo+torus_8cm
+    - pybullet+duck
+    - pybullet+mug
+  annotation_free: [gen_four_finger]   # no GT grasp of these hands is used: prior path only
+  prior_hands: null            # hands in the prior path (null = every hand of the store)
+  init_from: ""                # a model checkpoint to fine-tune (e.g. after adding a hand)
+  preset: cpu                  # cpu | paper (8 layers, d = 384; pipeline/somo/config.py)
+  overrides: {}                # DenoiserConfig fields replacing the preset's
+  device: auto                 # auto (CUDA when present) | cpu | cuda
+  diffusion: {}                # DiffusionConfig overrides (default: 1000 linear β in [1e-4, 0.02])
+  config:                      # pipeline/somo/config.py TrainConfig
+    steps: 3000
+    batch_size: 64
+    prior_fraction: 0.5        # share of each batch from the prior path
+    prior_weight: 1.0          # λ in L = L_GT + λ L_noGT
+    p_uncond: 0.1              # condition dropout on GT examples
+    lr: 1.0e-3                 # Adam (the paper: 1e-4 over 100k steps)
+    lr_gamma: 0.8              # StepLR factor ...
+    lr_step_size: 1000         # ... every 1000 steps (0: every lr_epochs GT epochs, the paper's
+    lr_epochs: 20              #   rule — every 60 steps on the default data's ~80 GT grasps)
+    grad_clip: 1.0
+    checkpoint_every: 250      # steps between resume states
+
+sample:                        # grasps from the model (pipeline/somo/sampler.py)
+  out: artifacts/sample/grasps.parquet
+  checkpoint: artifacts/train/model.safetensors
+  n: 16                        # grasps per (hand, evaluation object)
+  partial_view: -1             # -1 = full object clouds; V = the embed stage's partial view V
+  device: auto
+  config:                      # SampleConfig
+    steps: 100                 # DDIM steps (the paper's)
+    eta: 1.0
+    guidance: 1.25             # classifier-free guidance scale s (the paper's)
+    batch_size: 256
+  ik: {}                       # pipeline/hands/ik.py IKConfig overrides (64 LM iterations, ...)

@@ -4,7 +4,9 @@
 Latents are the frozen encoder's posterior means (C = 64 channels). Link tokens are computed in
 each link's own frame after normalising its K points to the unit ball (``center``, ``scale``:
 ``x_unit = (x − center) / scale``, metres). Object tokens likewise in the object frame;
-``center`` is c_O and ``scale`` s_O of SOMO §3.2. ``cache_key`` = sha256 of (input arrays,
+``center`` is c_O and ``scale`` s_O of SOMO §3.2. Beside the full-cloud tokens: one-side partial
+views (evaluation on partial observations) and seeded subsets of the surface (training
+augmentation), each normalised by its own points. ``cache_key`` = sha256 of (input arrays,
 encoder digest, embedding parameters, schema version): a rerun with an equal key is skipped.
 """
 
@@ -38,7 +40,7 @@ HAND_EMBEDDING = GroupSpec(
 
 OBJECT_EMBEDDING = GroupSpec(
     kind="somo.embed.object",
-    version=1,
+    version=2,
     arrays=(
         ArraySpec("tokens", "float32", ("P", "C"), "patch latent tokens of the whole cloud"),
         ArraySpec("token_xyz", "float32", ("P", 3), "patch query positions, unit-ball frame"),
@@ -52,6 +54,11 @@ OBJECT_EMBEDDING = GroupSpec(
                   "unit direction; points beyond the plane through the keep-quantile removed"),
         ArraySpec("partial_center", "float64", ("V", 3), "each view's own c_O, object frame, m"),
         ArraySpec("partial_scale", "float64", ("V",), "each view's own s_O, m"),
+        ArraySpec("subset_tokens", "float32", ("S", "P", "C"),
+                  "patch tokens of S more seeded point subsets of the whole surface (training "
+                  "augmentation: SOMO draws a new point set per iteration; S may be 0)"),
+        ArraySpec("subset_center", "float64", ("S", 3), "each subset's own c_O, object frame, m"),
+        ArraySpec("subset_scale", "float64", ("S",), "each subset's own s_O, m"),
     ),
     attrs=(
         AttrSpec("object_id", str, doc="object id (dataset+name)"),

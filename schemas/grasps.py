@@ -46,14 +46,15 @@ from schemas.core import ArraySpec, AttrSpec, GroupSpec, validate_table
 
 META_KEY = b"somo"
 SPLITS = ("train", "validate", "unassigned")
-SOURCE_FORMATS = ("cmap", "cmap-filtered", "multidex", "synth", "augment")
+SOURCE_FORMATS = ("cmap", "cmap-filtered", "multidex", "synth", "augment", "somo")
 REJECT_REASONS = ("unknown_robot", "wrong_length", "non_finite", "out_of_limits", "bad_rotation",
                   "malformed_row")
 # values of the stored root rotation per source format (Euler XYZ or rot6d)
 # (synth / augment: the optimiser's root rotation as a wxyz quaternion, = root_quat)
-SOURCE_ROOT_LEN = {"cmap": 6, "cmap-filtered": 3, "multidex": 6, "synth": 4, "augment": 4}
+SOURCE_ROOT_LEN = {"cmap": 6, "cmap-filtered": 3, "multidex": 6, "synth": 4, "augment": 4,
+                   "somo": 4}
 POST_SIM = {"cmap": False, "cmap-filtered": True, "multidex": False, "synth": False,
-            "augment": False}
+            "augment": False, "somo": False}
 QUAT_TOL = 1e-5
 
 FRAMES = ("object frame = the object mesh file's coordinates, identity pose, unscaled; "
@@ -133,10 +134,33 @@ ENERGY_COLUMNS: tuple[tuple[pa.Field, str], ...] = tuple(
         ("spen", "m, self-penetration between non-adjacent links"),
         ("joints", "rad | m, joint-limit excess"),
     ))
-OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS
+# `somo-data sample` adds SAMPLE_COLUMNS: what the model predicted and how IK fitted it.
+SAMPLE_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
+    (pa.field("link_pose_pred", pa.list_(pa.float32()), nullable=False),
+     "(L·6,) the sampled link poses [t (3) m, axis-angle (3) rad] per token link, object frame"),
+    (pa.field("ik_converged", pa.bool_(), nullable=False),
+     "IK met its tolerances within its iteration budget (False: a PF, an IK failure)"),
+    (pa.field("ik_iterations", pa.int32(), nullable=False), "IK iterations used"),
+    (pa.field("ik_position_error_mean", pa.float32(), nullable=False),
+     "mm, mean over links of |t_FK(q) - t_pred|"),
+    (pa.field("ik_position_error_max", pa.float32(), nullable=False), "mm, the largest one"),
+    (pa.field("ik_rotation_error_mean", pa.float32(), nullable=False),
+     "deg, mean over links of the angle of R_pred^T R_FK(q)"),
+    (pa.field("ik_rotation_error_max", pa.float32(), nullable=False), "deg, the largest one"),
+    (pa.field("guidance", pa.float32(), nullable=False), "classifier-free guidance scale s"),
+    (pa.field("ddim_steps", pa.int32(), nullable=False), "DDIM steps S"),
+    (pa.field("partial_view", pa.int32(), nullable=False),
+     "-1: the full object cloud; v >= 0: the embed stage's one-side partial view v"),
+    (pa.field("sample_seconds", pa.float32(), nullable=False),
+     "s per grasp of denoising (its batch's time shared by its grasps)"),
+    (pa.field("ik_seconds", pa.float32(), nullable=False), "s per grasp of IK, likewise"),
+)
+OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS + \
+    SAMPLE_COLUMNS
 _OPTIONAL = {f.name: f for f, _ in OPTIONAL_COLUMNS}
 FILTER_COLUMN_NAMES = tuple(f.name for f, _ in FILTER_COLUMNS)
 ENERGY_COLUMN_NAMES = tuple(f.name for f, _ in ENERGY_COLUMNS)
+SAMPLE_COLUMN_NAMES = tuple(f.name for f, _ in SAMPLE_COLUMNS)
 
 
 def file_schema(names: list[str] | tuple[str, ...]) -> pa.Schema:
@@ -170,7 +194,7 @@ GRASPS_META: dict[str, Any] = {
         "q": "(J,) float32 rad | m, canonical joint order, mimic joints as stored",
         "source": "source file, relative to the project root when inside it",
         "source_index": "tuple index in the source's metadata list",
-        "source_format": "cmap | cmap-filtered | multidex",
+        "source_format": "cmap | cmap-filtered | multidex | synth | augment | somo",
         "source_robot": "robot name as written in the source",
         "source_root": "(3,) Euler XYZ rad or (6,) rot6d, the root rotation exactly as stored",
         "is_post_sim": "True for cmap-filtered (D(R,O) stores post-simulation poses)",

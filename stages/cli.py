@@ -9,6 +9,8 @@ from stages import embed as embed_stage
 from stages import encoder as encoder_stage
 from stages import filter as filter_stage
 from stages import grasps, hands, objects, prior
+from stages import sample as sample_stage
+from stages import train as train_stage
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode=None,
                   help="Build, check and use dexterous-grasp datasets for many robot hands.")
@@ -22,6 +24,8 @@ app.command("augment")(augment_stage.augment)
 app.command("filter")(filter_stage.filter_grasps)
 app.add_typer(encoder_stage.app, name="encoder")
 app.command("embed")(embed_stage.embed)
+app.command("train")(train_stage.train_model)
+app.command("sample")(sample_stage.sample)
 
 
 METAVARS = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "Path": "PATH", "bool": ""}

@@ -48,7 +48,7 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
               help="auto | cpu | cuda [params: embed.device]")] = None,
           force: Annotated[bool, typer.Option(help="recompute even if up to date")] = False,
           ) -> None:
-    """The ``embed`` stage: link tokens per hand, patch tokens per object (cached)."""
+    """The embed stage (DVC): link tokens per hand, patch tokens per object (cached)."""
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)
     objects_store = param(params, "objects.store", Path, root=root)
@@ -62,6 +62,7 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
                "object_tokens": param(params, "embed.object_tokens", int, root=root),
                "partial_views": n_views,
                "partial_keep": param(params, "embed.partial_keep", float, root=root),
+               "object_subsets": param(params, "embed.object_subsets", int, root=root),
                "seed": seed}
     if cfg_links["link_pool"] not in POOLS:
         raise ParamsError(f"embed.link_pool must be one of {POOLS}", path=root / "params.yaml",
@@ -71,6 +72,9 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
         if v < 1:
             raise ParamsError(f"embed.{k} must be >= 1, got {v}", path=root / "params.yaml",
                               fix="give a positive count")
+    if cfg_obj["object_subsets"] < 0:
+        raise ParamsError("embed.object_subsets must be >= 0", path=root / "params.yaml",
+                          fix="e.g. object_subsets: 8")
     if n_views < 0 or not 0.0 < cfg_obj["partial_keep"] < 1.0:
         raise ParamsError("embed.partial_views must be >= 0 and embed.partial_keep in (0, 1)",
                           path=root / "params.yaml", fix="e.g. partial_views: 4, partial_keep: 0.5")
@@ -108,7 +112,7 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
             skipped += 1
             continue
         done += 1
-        n_obj += 1 + n_views
+        n_obj += 1 + n_views + cfg_obj["object_subsets"]
     t_obj = time.perf_counter() - t1
     rate = []
     if n_links:

@@ -132,7 +132,9 @@ def test_adaln_zero_blocks_are_identity_at_initialisation():
         assert not block.modulation.weight.any() and not block.modulation.bias.any()
         gates = block.modulation(c).chunk(9, dim=-1)[2::3]
         assert all(not g.any() for g in gates)
-        assert torch.equal(block(x, c, mask, context, torch.tensor([True, False])), x)
+        rows = torch.tensor([0])                               # example 0 conditioned
+        k, v = block.cross_attn.keys_values(context[rows])
+        assert torch.equal(block(x, c, mask, rows, k, v), x)
     assert torch.equal(model(pose, latent, mask, t, obj), torch.zeros(B, L, 6))
 
 

@@ -121,3 +121,21 @@ def config_from_params(cls: type[T], params: dict[str, Any], key: str, *, root: 
         raise ParamsError(f"bad {key} value ({e})", path=where,
                           fix=f"give values of the types of {cls.__name__}'s fields") from None
     return cfg
+
+
+def string_list(params: dict[str, Any], key: str, *, root: Path, allow_null: bool = False
+                ) -> list[str] | None:
+    """The list of strings at ``key`` (``null`` → None when ``allow_null``)."""
+    node = param(params, key.rpartition(".")[0], dict, root=root) if "." in key else params
+    leaf = key.rpartition(".")[2]
+    if leaf not in node:
+        raise ParamsError(f"missing parameter {key!r}", path=root / PARAMS_FILE,
+                          fix=f"add {key} to params.yaml")
+    v = node[leaf]
+    if v is None and allow_null:
+        return None
+    if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        raise ParamsError(f"parameter {key!r} = {v!r} must be a list of names",
+                          path=root / PARAMS_FILE,
+                          fix=f"write {key}: [name, ...]" + (" or null" if allow_null else ""))
+    return v

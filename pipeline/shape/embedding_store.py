@@ -81,6 +81,7 @@ def embed_object(model: ShapeVAE, digest: str, so: StoredObject, object_id: str,
     ``path`` unless its key is unchanged.
 
     ``cfg``: ``object_points`` (N), ``object_tokens`` (P), ``partial_views``, ``partial_keep``,
+    ``object_subsets`` (S seeded point subsets of the whole surface, seeds seed + 1 … seed + S),
     ``seed``. Returns True when it computed."""
     surf = so.arrays["surface"]
     ih = array_hash(surf)
@@ -93,6 +94,9 @@ def embed_object(model: ShapeVAE, digest: str, so: StoredObject, object_id: str,
     views = [object_tokens(model, partial_cloud(surf, d, cfg["partial_keep"]),
                            n_points=cfg["object_points"], num_tokens=cfg["object_tokens"],
                            seed=cfg["seed"]) for d in dirs]
+    subsets = [object_tokens(model, surf, n_points=cfg["object_points"],
+                             num_tokens=cfg["object_tokens"], seed=cfg["seed"] + 1 + k)
+               for k in range(cfg["object_subsets"])]
     P, C = full.tokens.shape
     write_single_group(path, OBJECT_EMBEDDING, {
         "tokens": full.tokens, "token_xyz": full.xyz,
@@ -106,6 +110,11 @@ def embed_object(model: ShapeVAE, digest: str, so: StoredObject, object_id: str,
         "partial_center": np.stack([v.center for v in views]) if views
         else np.zeros((0, 3)),
         "partial_scale": np.array([v.scale for v in views], np.float64),
+        "subset_tokens": np.stack([v.tokens for v in subsets]) if subsets
+        else np.zeros((0, P, C), np.float32),
+        "subset_center": np.stack([v.center for v in subsets]) if subsets
+        else np.zeros((0, 3)),
+        "subset_scale": np.array([v.scale for v in subsets], np.float64),
     }, {"object_id": object_id, "mesh_hash": so.attrs["mesh_hash"], "encoder_digest": digest,
         "encoder_config": model.config.to_dict(), "config": cfg, "input_hash": ih,
         "cache_key": key})

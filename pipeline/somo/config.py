@@ -163,8 +163,12 @@ class TrainConfig:
     prior path when there are prior hands (the rest GT); prior_weight: λ of
     ``L = L_GT + λ·L_noGT``; p_uncond: probability that a GT example's object condition is
     dropped; lr: Adam learning rate; lr_gamma / lr_epochs: StepLR multiplies the rate by
-    ``lr_gamma`` every ``lr_epochs`` passes over the GT examples (expressed in steps from the
-    data: ``lr_epochs · ceil(N_GT / GT per batch)``); grad_clip: gradient-norm clip;
+    ``lr_gamma`` every ``lr_step_size`` steps, or — with ``lr_step_size`` 0 — every
+    ``lr_epochs`` passes over the GT examples, the paper's rule, in steps from the data:
+    ``lr_epochs · ceil(N_GT / GT per batch)`` (on the paper's extended data, ~358k grasps at 64
+    per batch, that is ~112k steps: no decay within its 100k; on the default data's ~80 GT
+    grasps it would be every 60 steps, so the default sets a step size); grad_clip:
+    gradient-norm clip;
     checkpoint_every: steps between resume states; seed: every random draw of the run.
     """
 
@@ -176,6 +180,7 @@ class TrainConfig:
     lr: float = 1e-4
     lr_gamma: float = 0.8
     lr_epochs: int = 20
+    lr_step_size: int = 0
     grad_clip: float = 1.0
     checkpoint_every: int = 250
     seed: int = 0
@@ -183,6 +188,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr_epochs", "checkpoint_every"):
             _positive_int("TrainConfig", name, getattr(self, name))
+        if not isinstance(self.lr_step_size, int) or self.lr_step_size < 0:
+            raise InputError(f"TrainConfig.lr_step_size must be an integer >= 0, got "
+                             f"{self.lr_step_size!r}", fix="0 = from lr_epochs, else steps")
         for name, lo, hi in (("prior_fraction", 0.0, 1.0), ("p_uncond", 0.0, 1.0),
                              ("lr_gamma", 0.0, 1.0)):
             v = getattr(self, name)

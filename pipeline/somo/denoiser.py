@@ -17,8 +17,10 @@ C_l = ``link_latent``, C_o = ``object_latent``):
   noise, concatenated → (B, L, 6); zero at padded links.
 
 Classifier-free guidance (§3.3): an example with ``cond = False`` is unconditional — its object
-tokens are replaced by zeros (V_O ← 0) and its cross-attention branch is multiplied by 0 (the
-sub-block is skipped), so its output does not depend on its object tokens at all.
+tokens are not used (V_O ← 0) and its cross-attention sub-block is skipped (computed only for the
+conditioned rows), so its output does not depend on its object tokens at all. The object side of
+the cross-attention (projection, keys, values) does not depend on the diffusion step: a sampler
+computes it once (:meth:`SomoDenoiser.object_context`) and passes it to every step.
 
 Initialisation (DiT): linear layers Xavier-uniform with zero bias, timestep MLP N(0, 0.02²); every
 AdaLN modulation layer and the last layer of both heads are zero, so at initialisation every gate
@@ -28,6 +30,7 @@ is 0 (each block is the identity) and the predicted noise is 0.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -65,6 +68,23 @@ class Mlp(nn.Module):
         return self.fc2(F.silu(self.fc1(x)))
 
 
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+           key_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """softmax(q kᵀ / √d) v. q: (B, H, N, d_h); k, v: (B, H, M, d_h); key_mask: (B, 1, 1, M)
+    bool, True = may be attended to → (B, H, N, d_h).
+
+    Training (autograd on) uses torch's fused kernel; without autograd the plain matrix
+    products, about twice as fast on CPU for the few links and object tokens of a hand
+    (measured: 6.7 vs 16.3 ms for 512 × 4 heads × 22 links with a mask; the fused kernel is
+    faster with its backward pass, 43 vs 57 ms)."""
+    if torch.is_grad_enabled():
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
+    s = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
+    if key_mask is not None:
+        s = s.masked_fill(~key_mask, float("-inf"))
+    return s.softmax(-1) @ v
+
+
 class SelfAttention(nn.Module):
     """Multi-head self-attention over the links of each hand (Eq. 2)."""
 
@@ -79,7 +99,7 @@ class SelfAttention(nn.Module):
         (B, L, d). Padded keys get zero weight, so they cannot influence any query."""
         B, L, d = x.shape
         q, k, v = self.qkv(x).view(B, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask[:, None, None, :])
+        out = attend(q, k, v, key_mask[:, None, None, :])
         return self.out(out.transpose(1, 2).reshape(B, L, d))
 
 
@@ -93,14 +113,30 @@ class CrossAttention(nn.Module):
         self.kv = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, d) queries; context: (B, P, d) object features → (B, L, d)."""
+    def keys_values(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """context: (B, P, d) object features → keys, values (B, H, P, d / H) each."""
+        B, P, d = context.shape
+        H = self.heads
+        k, v = self.kv(context).view(B, P, 2, H, d // H).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """x: (B, L, d) queries; k, v: (B, H, P, d / H) from :meth:`keys_values` → (B, L, d)."""
         B, L, d = x.shape
-        H, hd = self.heads, d // self.heads
-        q = self.q(x).view(B, L, H, hd).transpose(1, 2)
-        k, v = self.kv(context).view(B, context.shape[1], 2, H, hd).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v)
+        q = self.q(x).view(B, L, self.heads, d // self.heads).transpose(1, 2)
+        out = attend(q, k, v)
         return self.out(out.transpose(1, 2).reshape(B, L, d))
+
+
+@dataclass
+class ObjectContext:
+    """The object side of the cross-attention, computed once per batch of object tokens and
+    reused at every denoising step (it does not depend on the step): ``rows`` (Bc,) long, the
+    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, H, P, d / H)."""
+
+    rows: torch.Tensor
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
 
 
 class SomoBlock(nn.Module):
@@ -121,17 +157,19 @@ class SomoBlock(nn.Module):
         self.modulation = nn.Linear(d, 9 * d)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, link_mask: torch.Tensor,
-                context: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+                rows: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """x: (B, L, d) link features; c: (B, d) timestep embedding c_m; link_mask: (B, L) bool
-        True = valid link; context: (B, P, d) projected object tokens (of zeros for
-        unconditional examples); cond: (B,) bool, False = the cross-attention branch of that
-        example is multiplied by 0 (skipped) → (B, L, d)."""
+        True = valid link; rows: (Bc,) long, the conditioned examples; k, v: (Bc, H, P, d / H)
+        their object keys / values. The cross-attention branch runs for those rows only: for the
+        others (unconditional) it is skipped, i.e. contributes exactly 0 → (B, L, d)."""
         (shift1, scale1, gate1, shift2, scale2, gate2,
          shift3, scale3, gate3) = self.modulation(F.silu(c)).chunk(9, dim=-1)
         x = x + gate1[:, None] * self.self_attn(modulate(self.norm1(x), shift1, scale1),
                                                 link_mask)
-        cross = self.cross_attn(modulate(self.norm2(x), shift2, scale2), context)
-        x = x + cond.to(x.dtype)[:, None, None] * gate2[:, None] * cross
+        if rows.numel():
+            xc = modulate(self.norm2(x[rows]), shift2[rows], scale2[rows])
+            cross = gate2[rows, None] * self.cross_attn(xc, k, v)
+            x = x.index_add(0, rows, cross)
         return x + gate3[:, None] * self.ffn(modulate(self.norm3(x), shift3, scale3))
 
 
@@ -168,9 +206,39 @@ class SomoDenoiser(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
+    def object_context(self, object_tokens: torch.Tensor | None, cond: torch.Tensor
+                       ) -> ObjectContext:
+        """The cross-attention keys / values of the conditioned examples, per block.
+
+        Args:
+            object_tokens: (B, P, object_latent) object patch tokens with s_O appended, or None
+                (then ``cond`` must be all False).
+            cond: (B,) bool, True = conditioned on the object.
+        """
+        B = cond.shape[0]
+        if cond.dtype != torch.bool or cond.ndim != 1:
+            raise InputError(f"cond must be a (B,) bool tensor, got {tuple(cond.shape)} "
+                             f"{cond.dtype}", fix="pass one flag per example")
+        rows = cond.nonzero().squeeze(1)
+        if not rows.numel():
+            return ObjectContext(rows, [], [])
+        if object_tokens is None:
+            raise InputError("cond asks for object conditioning but object_tokens is None",
+                             fix="pass object_tokens, or cond all False")
+        if object_tokens.ndim != 3 or object_tokens.shape[0] != B \
+                or object_tokens.shape[2] != self.cfg.object_latent:
+            raise InputError(f"object_tokens must be (B, P, {self.cfg.object_latent}) with "
+                             f"B = {B}, got {tuple(object_tokens.shape)}",
+                             fix=f"append s_O to the {self.cfg.object_latent - 1} encoder "
+                                 "channels")
+        context = self.object_in(object_tokens[rows])                              # (Bc, P, d)
+        kv = [block.cross_attn.keys_values(context) for block in self.blocks]
+        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv])
+
     def forward(self, pose: torch.Tensor, link_latent: torch.Tensor, link_mask: torch.Tensor,
                 t: torch.Tensor, object_tokens: torch.Tensor | None = None,
-                cond: torch.Tensor | None = None) -> torch.Tensor:
+                cond: torch.Tensor | None = None, *,
+                context: ObjectContext | None = None) -> torch.Tensor:
         """Predict the noise added to every valid link's pose.
 
         Args:
@@ -182,8 +250,10 @@ class SomoDenoiser(nn.Module):
             object_tokens: (B, P, object_latent) object patch tokens with s_O appended, or None
                 when the whole batch is unconditional.
             cond: (B,) bool, True = conditioned on the object, False = unconditional (object
-                tokens zeroed, cross-attention skipped). Default: all True when
+                tokens unused, cross-attention skipped: V_O ← 0). Default: all True when
                 ``object_tokens`` is given, else all False.
+            context: :meth:`object_context` of (object_tokens, cond), computed once and reused
+                over the denoising steps (then ``object_tokens`` / ``cond`` are not needed).
 
         Returns:
             (B, L, 6) predicted noise [ε̂^t (3), ε̂^r (3)]; zero at padded links.
@@ -203,33 +273,23 @@ class SomoDenoiser(nn.Module):
         if not bool(link_mask.any(dim=1).all()):
             raise InputError("an example of the batch has no valid link",
                              fix="give every example at least one link (link_mask True)")
-        if cond is None:
-            cond = torch.full((B,), object_tokens is not None, dtype=torch.bool,
-                              device=link_mask.device)
-        if cond.shape != (B,) or cond.dtype != torch.bool:
-            raise InputError(f"cond must be a (B,) = ({B},) bool tensor, got "
-                             f"{tuple(cond.shape)} {cond.dtype}", fix="pass one flag per example")
-        if object_tokens is None:
-            if bool(cond.any()):
-                raise InputError("cond asks for object conditioning but object_tokens is None",
-                                 fix="pass object_tokens, or cond all False")
-            object_tokens = link_latent.new_zeros(B, 1, cfg.object_latent)
-        elif object_tokens.ndim != 3 or object_tokens.shape[0] != B \
-                or object_tokens.shape[2] != cfg.object_latent:
-            raise InputError(f"object_tokens must be (B, P, {cfg.object_latent}) with B = {B}, "
-                             f"got {tuple(object_tokens.shape)}",
-                             fix=f"append s_O to the {cfg.object_latent - 1} encoder channels")
+        if context is None:
+            if cond is None:
+                cond = torch.full((B,), object_tokens is not None, dtype=torch.bool,
+                                  device=link_mask.device)
+            if cond.shape != (B,):
+                raise InputError(f"cond must be a (B,) = ({B},) bool tensor, got "
+                                 f"{tuple(cond.shape)}", fix="pass one flag per example")
+            context = self.object_context(object_tokens, cond)
 
         valid = link_mask[..., None]
         pose = torch.where(valid, pose, 0.0)
         link_latent = torch.where(valid, link_latent, 0.0)
-        object_tokens = torch.where(cond[:, None, None], object_tokens, 0.0)      # V_O ← 0
-
         x = self.robot_in(torch.cat([pose, self.link_mlp(link_latent)], dim=-1))  # (B, L, d)
-        context = self.object_in(object_tokens)                                  # (B, P, d)
         c = self.time_mlp(timestep_embedding(t, cfg.time_embed).to(x.dtype))    # (B, d)
-        for block in self.blocks:
-            x = block(x, c, link_mask, context, cond)
+        for i, block in enumerate(self.blocks):
+            kv = (context.keys[i], context.values[i]) if context.rows.numel() else (None, None)
+            x = block(x, c, link_mask, context.rows, *kv)
         shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
         h = modulate(self.norm_out(x), shift, scale)
         eps = torch.cat([self.head_translation(h), self.head_rotation(h)], dim=-1)

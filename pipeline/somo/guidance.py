@@ -14,7 +14,7 @@ import math
 import torch
 
 from pipeline.core.errors import InputError
-from pipeline.somo.denoiser import SomoDenoiser
+from pipeline.somo.denoiser import ObjectContext, SomoDenoiser
 from pipeline.somo.schedule import DDPMSchedule, check_eta
 
 
@@ -26,8 +26,8 @@ def check_scale(scale: float) -> None:
 
 
 def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Tensor,
-                 link_mask: torch.Tensor, t: torch.Tensor, object_tokens: torch.Tensor,
-                 scale: float) -> torch.Tensor:
+                 link_mask: torch.Tensor, t: torch.Tensor, object_tokens: torch.Tensor | None,
+                 scale: float, *, context: ObjectContext | None = None) -> torch.Tensor:
     """Eq. 8 with one batched forward of 2B examples.
 
     Args:
@@ -36,20 +36,31 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
             True = valid link; t: (B,) long steps.
         object_tokens: (B, P, object_latent) object tokens (s_O appended).
         scale: guidance scale s (finite; 0 = unconditional, 1 = conditional).
+        context: :func:`guidance_context` of the object tokens, computed once per sampling run
+            (then ``object_tokens`` may be None).
 
     Returns:
         (B, L, 6) guided noise (1 − s)·ε̂(uncond) + s·ε̂(cond); zero at padded links.
     """
     check_scale(scale)
-    if object_tokens is None:
-        raise InputError("guidance needs object tokens for its conditional pass",
-                         fix="pass object_tokens, or call the model with cond all False")
+    if context is None:
+        if object_tokens is None:
+            raise InputError("guidance needs object tokens for its conditional pass",
+                             fix="pass object_tokens, or call the model with cond all False")
+        context = guidance_context(model, object_tokens)
     B = pose.shape[0]
-    cond = torch.arange(2 * B, device=link_mask.device) >= B          # B False, then B True
     eps = model(pose.repeat(2, 1, 1), link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1),
-                t.repeat(2), object_tokens.repeat(2, 1, 1), cond)
+                t.repeat(2), context=context)
     eps_uncond, eps_cond = eps[:B], eps[B:]
     return (1 - scale) * eps_uncond + scale * eps_cond
+
+
+def guidance_context(model: SomoDenoiser, object_tokens: torch.Tensor) -> ObjectContext:
+    """The object context of a guided 2B batch: B unconditional copies (no context), then the
+    B conditioned ones. object_tokens: (B, P, object_latent)."""
+    B = object_tokens.shape[0]
+    cond = torch.arange(2 * B, device=object_tokens.device) >= B      # B False, then B True
+    return model.object_context(object_tokens.repeat(2, 1, 1), cond)
 
 
 @torch.no_grad()
@@ -81,12 +92,14 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
     valid = link_mask[..., None].to(link_latent.dtype)
     x = torch.randn((B, L, model.cfg.pose_dim), generator=generator, device=link_latent.device,
                     dtype=link_latent.dtype) * valid
+    context = guidance_context(model, object_tokens) if object_tokens is not None else None
     for i, t in enumerate(timesteps):
         t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
         tt = torch.full((B,), t, dtype=torch.long, device=link_latent.device)
         if object_tokens is None:
             eps = model(x, link_latent, link_mask, tt)
         else:
-            eps = guided_noise(model, x, link_latent, link_mask, tt, object_tokens, scale)
+            eps = guided_noise(model, x, link_latent, link_mask, tt, None, scale,
+                               context=context)
         x = schedule.ddim_step(x, eps, t, t_prev, eta, generator) * valid
     return x

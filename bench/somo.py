@@ -1,0 +1,157 @@
+"""What SOMO learns on this machine: the two learning checks of the model, with their figures.
+
+    python bench/somo.py prior   [--hand H] [--steps N] [--n 200]
+    python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
+
+Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
+
+- ``prior``: train on one hand's morphology-prior samples only (no object, no GT), then sample
+  unconditionally: after IK, the mean link residual (mm) and the PF rate (IK not converged) —
+  the model learned the hand's morphology, not noise, when the residual is a few mm. The untrained
+  model's figures are printed beside them.
+- ``overfit``: one hand × one object × its stable grasps of the filter output (up to 16), trained
+  until it fits them; samples after IK: distance of each sampled grasp's links to the nearest
+  training grasp's (mm), and the stability test's success rate on the samples.
+
+Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.geometry.rotations import vec_to_pose  # noqa: E402
+from pipeline.hands.ik import IKConfig, solve_ik  # noqa: E402
+from pipeline.hands.kinematics import HandKinematics  # noqa: E402
+from pipeline.hands.store import read_hand  # noqa: E402
+from pipeline.somo.config import DiffusionConfig, SampleConfig, TrainConfig, preset  # noqa: E402
+from pipeline.somo.dataset import (  # noqa: E402
+    ObjectSplit,
+    build_training_set,
+    condition_tokens,
+    denormalise_poses,
+)
+from pipeline.somo.guidance import sample_ddim  # noqa: E402
+from pipeline.somo.sampler import ObjectCondition, sample_grasps  # noqa: E402
+from pipeline.somo.schedule import DDPMSchedule  # noqa: E402
+from pipeline.somo.train import train  # noqa: E402
+
+A = ROOT / "artifacts"
+
+
+def _train(data, steps: int, batch: int, lr: float, seed: int = 0):
+    cfg = TrainConfig(steps=steps, batch_size=batch, lr=lr, lr_step_size=max(1, steps // 3),
+                      checkpoint_every=steps, seed=seed, prior_fraction=0.5)
+    with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        res = train(data, preset("cpu"), DiffusionConfig(), cfg, checkpoint=Path(d) / "s",
+                    run_key="bench", device=torch.device("cpu"))
+        print(f"  trained {steps} steps of batch {batch} in {time.perf_counter() - t:.0f} s; "
+              f"last-100 loss {np.nanmean(res.history[-100:, 1]):.3f}")
+    return res.model
+
+
+def _ik_figures(kin: HandKinematics, link_vec: torch.Tensor) -> tuple[float, float, float, float]:
+    """link_vec (n, L, 6) metric → (mean link residual mm, mean rotation residual deg, PF %,
+    ms per grasp)."""
+    t = time.perf_counter()
+    r = solve_ik(kin, vec_to_pose(link_vec.double()), config=IKConfig())
+    ms = (time.perf_counter() - t) / len(link_vec) * 1e3
+    return (float(r.position_error.mean() * 1e3), float(np.degrees(r.rotation_error.mean())),
+            float(100 * (~r.converged).float().mean()), ms)
+
+
+def prior(a) -> None:
+    split = ObjectSplit((), ())
+    data = build_training_set(grasps=None, hands_store=A / "hands.zarr", embed_dir=A / "embed",
+                              prior_dir=A / "prior", split=split, annotation_free=[a.hand],
+                              prior_hands=[a.hand])
+    sh = read_hand(A / "hands.zarr", a.hand)
+    kin = HandKinematics(sh.kinematic_spec(), dtype=torch.float64)
+    L = len(data.hands[0].link_names)
+    lat = torch.from_numpy(data.hands[0].latent)[None].expand(a.n, L, -1).contiguous()
+    mask = torch.ones(a.n, L, dtype=torch.bool)
+    sched = DDPMSchedule()
+    print(f"prior path only: {a.hand} ({L} links), s_ref {data.s_ref:.3f} m")
+    for name, model in (("untrained", None), ("trained", "train")):
+        if model is None:
+            torch.manual_seed(0)
+            from pipeline.somo.denoiser import SomoDenoiser
+            m = SomoDenoiser(preset("cpu")).eval()
+        else:
+            m = _train(data, a.steps, a.batch, a.lr).eval()
+        x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps,
+                         generator=torch.Generator().manual_seed(1))
+        vec = denormalise_poses(x0.double(), torch.zeros(a.n, 3, dtype=torch.float64),
+                                torch.full((a.n,), data.s_ref, dtype=torch.float64))
+        res, rot, pf, ms = _ik_figures(kin, vec)
+        print(f"  {name:10s} unconditional samples after IK: mean link residual {res:.2f} mm, "
+              f"{rot:.1f} deg, PF {pf:.1f} %, IK {ms:.2f} ms/grasp")
+
+
+def overfit(a) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(A / "filter" / "grasps.parquet")
+    m = np.array(t.column("stable").to_pylist()) & \
+        (np.array(t.column("hand").to_pylist()) == a.hand) & \
+        (np.array(t.column("object").to_pylist()) == a.object)
+    if m.sum() == 0:
+        raise SystemExit(f"no stable grasp of {a.hand} on {a.object} in the filter output")
+    with tempfile.TemporaryDirectory() as d:
+        sub = Path(d) / "g.parquet"
+        keep = np.flatnonzero(m)[:16]
+        pq.write_table(t.take(pa.array(keep)), sub)
+        data = build_training_set(grasps=sub, hands_store=A / "hands.zarr",
+                                  embed_dir=A / "embed", prior_dir=A / "prior",
+                                  split=ObjectSplit((a.object,), ()), annotation_free=[],
+                                  prior_hands=[a.hand])
+    print(f"overfit: {a.hand} × {a.object}, {len(data.gt_hand)} stable grasps")
+    model = _train(data, a.steps, a.batch, a.lr).eval()
+    o = data.objects[0]
+    cond = ObjectCondition(a.object, condition_tokens(o.tokens[0], o.scale[0]), o.center[0],
+                           float(o.scale[0]))
+    sh = read_hand(A / "hands.zarr", a.hand)
+    kin = HandKinematics(sh.kinematic_spec(), dtype=torch.float64)
+    res = sample_grasps(model, DDPMSchedule(), data.hands, [kin], [cond], [(0, 0)], a.n,
+                        SampleConfig(steps=a.ddim_steps), IKConfig(),
+                        torch.Generator().manual_seed(1))[0]
+    fk = kin.link_poses(torch.from_numpy(res.q), torch.from_numpy(res.root_pose))[..., :3, 3]
+    L = fk.shape[1]
+    train_t = torch.from_numpy(data.gt_t[:, :L]).double()                    # (N, L, 3)
+    dist = (fk[:, None] - train_t[None]).norm(dim=-1).mean(-1)               # (n, N)
+    near = dist.min(1).values * 1e3
+    print(f"  {a.n} samples after IK: link distance to the nearest training grasp "
+          f"median {near.median():.1f} mm, mean {near.mean():.1f} mm; IK converged "
+          f"{100 * res.converged.mean():.0f} %, IK residual {res.position_error.mean() * 1e3:.2f}"
+          f" mm")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("what", choices=["prior", "overfit"])
+    ap.add_argument("--hand", default="gen_three_finger")
+    ap.add_argument("--object", default="somo+box_4cm")
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--n", type=int, default=200)
+    ap.add_argument("--ddim-steps", type=int, default=100)
+    a = ap.parse_args()
+    print(f"torch threads {torch.get_num_threads()}")
+    {"prior": prior, "overfit": overfit}[a.what](a)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""Sampling grasps with SOMO: guided DDIM → per-link poses → un-normalise → batched IK.
+
+For every requested (hand, object) pair, ``n`` examples are drawn; examples of all pairs are
+batched together (hands padded to the batch's longest) for the denoiser, then grouped per hand
+for inverse kinematics (:func:`pipeline.hands.ik.solve_ik`). Poses come back in the object frame:
+``t = t̃ · s_O + c_O``, ``r = r̃ · π`` with the c_O / s_O of the point set the object tokens were
+computed from (the full cloud, or a partial view's own). Times are measured per batch and shared
+equally by its grasps (sampling and IK separately).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pipeline.geometry.rotations import vec_to_pose
+from pipeline.hands.ik import IKConfig, solve_ik
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.somo.config import SampleConfig
+from pipeline.somo.dataset import HandTokens, denormalise_poses
+from pipeline.somo.denoiser import SomoDenoiser
+from pipeline.somo.guidance import sample_ddim
+from pipeline.somo.schedule import DDPMSchedule
+
+
+@dataclass(frozen=True)
+class ObjectCondition:
+    """What the model is conditioned on for one object: ``tokens`` (P, C + 1) with s_O appended,
+    and the frame to un-normalise with: ``center`` (3,) m object frame, ``scale`` m."""
+
+    object_id: str
+    tokens: np.ndarray
+    center: np.ndarray
+    scale: float
+
+
+@dataclass
+class PairSamples:
+    """n sampled grasps of one (hand, object) pair.
+
+    link_pose (n, L, 6) predicted ``[t (m), axis-angle (rad)]`` object frame, token-link order ·
+    q (n, J) canonical order · root_pose (n, 4, 4) object frame · converged (n,) ·
+    iterations (n,) · position_error (n, L) m · rotation_error (n, L) rad (IK residual per link)
+    · sample_seconds / ik_seconds (n,) s per grasp.
+    """
+
+    hand: str
+    object_id: str
+    link_pose: np.ndarray
+    q: np.ndarray
+    root_pose: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    position_error: np.ndarray
+    rotation_error: np.ndarray
+    sample_seconds: np.ndarray
+    ik_seconds: np.ndarray
+
+
+def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],
+                      conditions: list[ObjectCondition], pairs: list[tuple[int, int]], n: int,
+                      cfg: SampleConfig, generator: torch.Generator
+                      ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Denoise ``n`` examples per (hand index, condition index) pair.
+
+    Returns (per pair: (n, L_h, 6) metric link poses, object frame; (len(pairs) · n,) seconds
+    per example, the sampling time of its batch shared equally)."""
+    dev = next(model.parameters()).device
+    examples = [(p, k) for p in range(len(pairs)) for k in range(n)]
+    out = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
+    secs = np.zeros(len(examples))
+    for s in range(0, len(examples), cfg.batch_size):
+        chunk = examples[s:s + cfg.batch_size]
+        B = len(chunk)
+        Lb = max(len(hands[pairs[p][0]].link_names) for p, _ in chunk)
+        C = hands[0].latent.shape[1]
+        lat = torch.zeros(B, Lb, C)
+        mask = torch.zeros(B, Lb, dtype=torch.bool)
+        objs, centers, scales = [], [], []
+        for i, (p, _) in enumerate(chunk):
+            h, o = pairs[p]
+            L = len(hands[h].link_names)
+            lat[i, :L] = torch.from_numpy(hands[h].latent)
+            mask[i, :L] = True
+            objs.append(conditions[o].tokens)
+            centers.append(conditions[o].center)
+            scales.append(conditions[o].scale)
+        tok = torch.from_numpy(np.stack(objs).astype(np.float32))
+        t0 = time.perf_counter()
+        x0 = sample_ddim(model, schedule, lat.to(dev), mask.to(dev), tok.to(dev),
+                         steps=cfg.steps, eta=cfg.eta, scale=cfg.guidance, generator=generator)
+        metric = denormalise_poses(x0.cpu().double(), torch.tensor(np.stack(centers)),
+                                   torch.tensor(scales, dtype=torch.float64))
+        secs[s:s + B] = (time.perf_counter() - t0) / B
+        for i, (p, k) in enumerate(chunk):
+            L = out[p].shape[1]
+            out[p][k] = metric[i, :L].numpy()
+    return out, secs
+
+
+def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],
+                  kinematics: list[HandKinematics], conditions: list[ObjectCondition],
+                  pairs: list[tuple[int, int]], n: int, cfg: SampleConfig, ik: IKConfig,
+                  generator: torch.Generator) -> list[PairSamples]:
+    """``n`` grasps per (hand index, condition index) pair: sampled link poses, then IK."""
+    poses, secs = sample_link_poses(model, schedule, hands, conditions, pairs, n, cfg, generator)
+    results: list[PairSamples | None] = [None] * len(pairs)
+    for h in sorted({h for h, _ in pairs}):
+        idx = [p for p, (hh, _) in enumerate(pairs) if hh == h]
+        kin = kinematics[h]
+        vec = torch.from_numpy(np.concatenate([poses[p] for p in idx])).to(kin.device, kin.dtype)
+        t0 = time.perf_counter()
+        res = solve_ik(kin, vec_to_pose(vec), config=ik)
+        ik_secs = (time.perf_counter() - t0) / len(vec)
+        for j, p in enumerate(idx):
+            sl = slice(j * n, (j + 1) * n)
+            results[p] = PairSamples(
+                hand=hands[h].name, object_id=conditions[pairs[p][1]].object_id,
+                link_pose=poses[p], q=res.q[sl].detach().cpu().double().numpy(),
+                root_pose=res.root_pose[sl].detach().cpu().double().numpy(),
+                converged=res.converged[sl].cpu().numpy(),
+                iterations=res.iterations[sl].cpu().numpy(),
+                position_error=res.position_error[sl].detach().cpu().double().numpy(),
+                rotation_error=res.rotation_error[sl].detach().cpu().double().numpy(),
+                sample_seconds=secs[p * n:(p + 1) * n], ik_seconds=np.full(n, ik_secs))
+    return results  # type: ignore[return-value]

@@ -1,0 +1,174 @@
+"""``somo-data sample``: the ``sample`` DVC stage — grasps from the trained SOMO model.
+
+For every chosen hand × object (default: every hand of the hands store × the checkpoint's
+evaluation objects), ``sample.n`` grasps: guided DDIM over per-link poses, un-normalised, then
+batched IK (:mod:`pipeline.somo.sampler`). The output is a grasps Parquet in the grasps schema
+(root pose, q in canonical order, ``source_format`` ``somo``) that ``somo-data filter`` reads as it
+is, plus the sampling columns (``schemas/grasps.py`` ``SAMPLE_COLUMNS``): predicted link poses,
+IK residuals, iterations, convergence, guidance, steps, seconds per grasp.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import pyarrow as pa
+import torch
+import typer
+
+from pipeline.core.devices import pick_device
+from pipeline.core.errors import ParamsError
+from pipeline.core.params import config_from_params, option_or_param, param
+from pipeline.core.paths import relative_to_root
+from pipeline.core.provenance import package_version
+from pipeline.grasps.store import write_grasps
+from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.hands.ik import IKConfig
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.store import read_hand, require_hands
+from pipeline.objects.store import require_objects
+from pipeline.somo.checkpoint import check_compatible, load_model
+from pipeline.somo.config import SampleConfig
+from pipeline.somo.dataset import (
+    condition_tokens,
+    encoder_digest_of,
+    read_hand_tokens,
+    read_object_token_sets,
+)
+from pipeline.somo.sampler import ObjectCondition, PairSamples, sample_grasps
+from pipeline.somo.schedule import DDPMSchedule
+from stages.common import context, echo, reports_errors, user_path, warn
+
+
+def sample_columns(s: PairSamples, cfg: SampleConfig, partial_view: int) -> dict[str, object]:
+    """The SAMPLE_COLUMNS of one pair's grasps (mm and degrees for the IK residuals)."""
+    n = len(s.q)
+    pos_mm, rot_deg = s.position_error * 1e3, np.degrees(s.rotation_error)
+    return {
+        "link_pose_pred": pa.array(s.link_pose.reshape(n, -1).tolist(), pa.list_(pa.float32())),
+        "ik_converged": pa.array(s.converged.astype(bool)),
+        "ik_iterations": pa.array(s.iterations.astype(np.int32)),
+        "ik_position_error_mean": pa.array(pos_mm.mean(1).astype(np.float32)),
+        "ik_position_error_max": pa.array(pos_mm.max(1).astype(np.float32)),
+        "ik_rotation_error_mean": pa.array(rot_deg.mean(1).astype(np.float32)),
+        "ik_rotation_error_max": pa.array(rot_deg.max(1).astype(np.float32)),
+        "guidance": pa.array(np.full(n, cfg.guidance, np.float32)),
+        "ddim_steps": pa.array(np.full(n, cfg.steps, np.int32)),
+        "partial_view": pa.array(np.full(n, partial_view, np.int32)),
+        "sample_seconds": pa.array(s.sample_seconds.astype(np.float32)),
+        "ik_seconds": pa.array(s.ik_seconds.astype(np.float32)),
+    }
+
+
+@reports_errors
+def sample(hand: Annotated[list[str] | None, typer.Option(
+               help="only these hands (repeatable) [default: every hand in the store]")] = None,
+           object_id: Annotated[list[str] | None, typer.Option(
+               "--object", help="these objects (repeatable) [default: the checkpoint's "
+                                "evaluation objects]")] = None,
+           n: Annotated[int | None, typer.Option(help="grasps per (hand, object) "
+                                                      "[params: sample.n]")] = None,
+           guidance: Annotated[float | None, typer.Option(
+               help="classifier-free guidance scale s [params: sample.guidance]")] = None,
+           steps: Annotated[int | None, typer.Option(help="DDIM steps [params: sample.steps]")]
+           = None,
+           partial_view: Annotated[int | None, typer.Option(
+               help="condition on the embed stage's one-side partial view V instead of the "
+                    "full cloud [params: sample.partial_view; -1 = full]")] = None,
+           checkpoint: Annotated[Path | None, typer.Option(
+               help="model checkpoint [params: sample.checkpoint]")] = None,
+           out: Annotated[Path | None, typer.Option(help="grasps Parquet [params: sample.out]")]
+           = None,
+           seed: Annotated[int | None, typer.Option(help="[params: seed]")] = None,
+           device: Annotated[str | None, typer.Option(
+               help="auto | cpu | cuda [params: sample.device]")] = None,
+           ) -> None:
+    """The sample stage (DVC): DDIM + guidance over link poses, then IK, to a grasps file."""
+    t0 = time.perf_counter()
+    root, params = context()
+    hands_store = param(params, "hands.store", Path, root=root)
+    objects_store = param(params, "objects.store", Path, root=root)
+    embed_dir = param(params, "embed.dir", Path, root=root)
+    ckpt = user_path(checkpoint, root) if checkpoint is not None else param(
+        params, "sample.checkpoint", Path, root=root)
+    dst = user_path(out, root) if out is not None else param(params, "sample.out", Path,
+                                                             root=root)
+    n_ = option_or_param(n, params, "sample.n", int, root=root)
+    if n_ < 1:
+        raise ParamsError(f"--n must be >= 1, got {n_}", fix="pass a positive --n")
+    view = option_or_param(partial_view, params, "sample.partial_view", int, root=root)
+    over = {k: v for k, v in (("guidance", guidance), ("steps", steps)) if v is not None}
+    cfg = config_from_params(SampleConfig, params, "sample.config", root=root, overrides=over)
+    ik_cfg = config_from_params(IKConfig, params, "sample.ik", root=root)
+    seed_ = option_or_param(seed, params, "seed", int, root=root)
+    dev = pick_device(device or param(params, "sample.device", str, root=root))
+
+    model, info = load_model(ckpt, dev)
+    if cfg.steps > info.diffusion.train_steps:
+        raise ParamsError(f"--steps {cfg.steps} exceeds the model's {info.diffusion.train_steps} "
+                          "diffusion steps", fix=f"pass --steps <= {info.diffusion.train_steps}")
+    hand_names = hand or require_hands(None, hands_store)
+    require_hands(hand_names, hands_store)
+    object_ids = object_id or list(info.meta["eval_objects"])
+    if not object_ids:
+        raise ParamsError("the checkpoint has no evaluation objects", path=ckpt,
+                          fix="pass --object ID (or set train.eval_objects and retrain)")
+    require_objects(object_ids, objects_store)
+    stored = {h: read_hand(hands_store, h) for h in hand_names}
+    tokens = [read_hand_tokens(embed_dir, h, list(stored[h].attrs["link_names"]))
+              for h in hand_names]
+    sets = [read_object_token_sets(embed_dir, o) for o in object_ids]
+    check_compatible(info, ckpt, link_latent=tokens[0].latent.shape[1],
+                     encoder_digest=encoder_digest_of(tokens, sets))
+    for h in hand_names:
+        if h not in info.hands:
+            warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path: its "
+                 "grasps come from other hands' knowledge only — fine-tune with "
+                 "train.init_from and the hand in the prior path")
+    conditions = []
+    for s in sets:
+        if view < 0:
+            conditions.append(ObjectCondition(s.object_id, condition_tokens(s.tokens[0],
+                                                                            s.scale[0]),
+                                              s.center[0], float(s.scale[0])))
+        elif view < len(s.partial_scale):
+            conditions.append(ObjectCondition(
+                s.object_id, condition_tokens(s.partial_tokens[view], s.partial_scale[view]),
+                s.partial_center[view], float(s.partial_scale[view])))
+        else:
+            raise ParamsError(f"--partial-view {view}: object {s.object_id!r} has "
+                              f"{len(s.partial_scale)} partial views",
+                              fix="pass a view index below embed.partial_views, or -1")
+    kins = [HandKinematics(stored[h].kinematic_spec(), device=dev, dtype=torch.float64)
+            for h in hand_names]
+    pairs = [(i, j) for i in range(len(hand_names)) for j in range(len(object_ids))]
+    gen = torch.Generator(device=dev).manual_seed(seed_)
+    echo(f"sample: {len(hand_names)} hands × {len(object_ids)} objects × {n_} grasps, "
+         f"{cfg.steps} DDIM steps, guidance {cfg.guidance}, "
+         f"{'full clouds' if view < 0 else f'partial view {view}'}, {dev}")
+    results = sample_grasps(model, DDPMSchedule(info.diffusion), tokens, kins, conditions,
+                            pairs, n_, cfg, ik_cfg, gen)
+    version = package_version("somo-sample/1")
+    source = f"somo:{relative_to_root(ckpt, root)}"
+    table = pa.concat_tables([
+        grasp_table(r.hand, r.object_id, r.root_pose, r.q, source=source, source_format="somo",
+                    version=version, split="validate", extra=sample_columns(r, cfg, view))
+        for r in results])
+    info_meta = {"sample": {"checkpoint": relative_to_root(ckpt, root), "n": n_,
+                            "config": cfg.to_dict(), "partial_view": view, "seed": seed_,
+                            "device": dev.type, "hands": hand_names, "objects": object_ids,
+                            "annotation_free": [h for h in hand_names
+                                                if info.hands.get(h, {}).get("annotation_free")]}}
+    write_grasps(table, dst, {h: hand_meta(stored[h]) for h in hand_names}, extra=info_meta)
+    echo(f"  wrote {table.num_rows} grasps → {dst}")
+    for h in hand_names:
+        rs = [r for r in results if r.hand == h]
+        conv = np.concatenate([r.converged for r in rs])
+        pos = np.concatenate([r.position_error.mean(1) for r in rs]) * 1e3
+        secs = np.concatenate([r.sample_seconds + r.ik_seconds for r in rs])
+        echo(f"  {h:<24} IK converged {100 * conv.mean():5.1f} %, link error {pos.mean():5.2f} "
+             f"mm mean, {1e3 * secs.mean():.1f} ms per grasp")
+    echo(f"  total {time.perf_counter() - t0:.1f} s")

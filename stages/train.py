@@ -1,0 +1,167 @@
+"""``somo-data train``: the ``train`` DVC stage — SOMO's morphology-prior diffusion model.
+
+Reads the filter output (its stable rows: the GT path), the prior stores (the prior path), the
+embeddings and the hands store (:mod:`pipeline.somo.dataset`), trains the denoiser
+(:mod:`pipeline.somo.train`) and writes the model checkpoint (``train.out``, safetensors with its
+configuration and the digests of what it was made from), the loss history (``train.losses``,
+TSV: ``dvc plots``) and ``train.metrics`` (JSON: ``dvc metrics``). A killed run resumes from its
+last resume state in ``train.resume_dir``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import torch
+import typer
+from tqdm import tqdm
+
+from pipeline.core.atomic import atomic_path
+from pipeline.core.devices import pick_device
+from pipeline.core.errors import ParamsError
+from pipeline.core.params import config_from_params, param, string_list
+from pipeline.core.paths import relative_to_root
+from pipeline.hands.store import read_hand
+from pipeline.objects.store import open_objects_store
+from pipeline.somo.checkpoint import check_compatible, load_model, save_model
+from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
+from pipeline.somo.dataset import build_training_set, split_objects
+from pipeline.somo.denoiser import count_parameters
+from pipeline.somo.train import LOG_COLUMNS, train
+from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
+
+
+@reports_errors
+def train_model(
+        steps: Annotated[int | None, typer.Option(help="optimiser steps [params: "
+                                                       "train.config.steps]")] = None,
+        init_from: Annotated[Path | None, typer.Option(
+            help="fine-tune from this model checkpoint [params: train.init_from]")] = None,
+        out: Annotated[Path | None, typer.Option(help="model checkpoint [params: train.out]")]
+        = None,
+        device: Annotated[str | None, typer.Option(
+            help="auto | cpu | cuda [params: train.device]")] = None,
+) -> None:
+    """The train stage (DVC): SOMO's denoiser on GT grasps + the morphology prior."""
+    t0 = time.perf_counter()
+    root, params = context()
+    hands_store = param(params, "hands.store", Path, root=root)
+    objects_store = param(params, "objects.store", Path, root=root)
+    embed_dir = param(params, "embed.dir", Path, root=root)
+    prior_dir = param(params, "prior.dir", Path, root=root)
+    dst = user_path(out, root) if out is not None else param(params, "train.out", Path, root=root)
+    grasps_s = param(params, "train.grasps", str, root=root)
+    grasps = root / grasps_s if grasps_s else None
+    split_s = param(params, "train.split_file", str, root=root)
+    split = split_objects(open_objects_store(objects_store),
+                          eval_objects=string_list(params, "train.eval_objects", root=root),
+                          split_file=root / split_s if split_s else None)
+    annotation_free = string_list(params, "train.annotation_free", root=root)
+    prior_hands = string_list(params, "train.prior_hands", root=root, allow_null=True)
+    over = {"seed": param(params, "seed", int, root=root)}
+    if steps is not None:
+        over["steps"] = steps
+    cfg = config_from_params(TrainConfig, params, "train.config", root=root, overrides=over)
+    diffusion = config_from_params(DiffusionConfig, params, "train.diffusion", root=root)
+    dev = pick_device(device or param(params, "train.device", str, root=root))
+    init_s = str(init_from) if init_from is not None else param(params, "train.init_from", str,
+                                                               root=root)
+    init_path = user_path(Path(init_s), root) if init_s else None
+
+    data = build_training_set(grasps=grasps, hands_store=hands_store, embed_dir=embed_dir,
+                              prior_dir=prior_dir, split=split, annotation_free=annotation_free,
+                              prior_hands=prior_hands)
+    encoder_digest = data.sources["encoder_digest"]
+    init_weights = None
+    if init_path is not None:
+        base, info = load_model(init_path)
+        check_compatible(info, init_path, link_latent=data.hands[0].latent.shape[1],
+                         encoder_digest=encoder_digest)
+        model_cfg, diffusion = info.denoiser, info.diffusion
+        init_weights = base.state_dict()
+    else:
+        try:
+            model_cfg = preset(param(params, "train.preset", str, root=root),
+                               **param(params, "train.overrides", dict, root=root))
+        except TypeError as e:
+            raise ParamsError(f"bad train.overrides ({e})", path=root / "params.yaml",
+                              fix="use DenoiserConfig fields (pipeline/somo/config.py)") from None
+    if model_cfg.link_latent != data.hands[0].latent.shape[1]:
+        raise ParamsError(f"the denoiser's link_latent {model_cfg.link_latent} differs from the "
+                          f"embeddings' {data.hands[0].latent.shape[1]}",
+                          path=root / "params.yaml", fix="set train.overrides.link_latent")
+    init_digest = hashlib.sha256(init_path.read_bytes()).hexdigest() if init_path else None
+    run = {"denoiser": model_cfg.to_dict(), "diffusion": diffusion.to_dict(),
+           "train": cfg.to_dict(), "data": data.digest(), "init": init_digest,
+           "device": dev.type}
+    run_key = hashlib.sha256(json.dumps(run, sort_keys=True).encode()).hexdigest()
+    resume = param(params, "train.resume_dir", Path, root=root) / f"{run_key[:24]}.safetensors"
+
+    counts = data.counts()
+    echo(f"train: {len(data.gt_hand)} GT grasps on {len(split.train)} training objects "
+         f"({len(split.evaluate)} held out), prior path {len(data.prior_poses)} hands; "
+         f"{cfg.steps} steps of batch {cfg.batch_size} on {dev}")
+    for h, c in counts.items():
+        tag = " (annotation-free)" if h in annotation_free else ""
+        echo(f"  {h:<24} GT {c['gt']:>6}  prior {c['prior']:>7}{tag}")
+    torch.manual_seed(cfg.seed)
+    bar = tqdm(total=cfg.steps, desc="train", unit="step", disable=not stderr_is_tty(),
+               dynamic_ncols=True)
+
+    def on_step(step: int, losses: dict) -> None:
+        bar.n = step
+        bar.set_postfix(loss=f"{losses['loss']:.4f}", refresh=False)
+        bar.update(0)
+
+    result = train(data, model_cfg, diffusion, cfg, checkpoint=resume, run_key=run_key,
+                   device=dev, init_weights=init_weights, on_step=on_step)
+    bar.close()
+    if result.resumed_from:
+        echo(f"  resumed at step {result.resumed_from} ({resume.name})")
+
+    hands_meta = {}
+    for i, h in enumerate(data.hands):
+        sh = read_hand(hands_store, h.name)
+        hands_meta[h.name] = {"links": list(h.link_names), "gt": counts[h.name]["gt"],
+                              "prior": counts[h.name]["prior"] > 0,
+                              "annotation_free": h.name in annotation_free,
+                              "content_hash": sh.attrs["content_hash"]}
+    hist = result.history
+    tail = hist[-min(len(hist), 100):]
+    final = {c: float(np.nanmean(tail[:, k])) if np.isfinite(tail[:, k]).any() else None
+             for k, c in enumerate(LOG_COLUMNS) if c != "step"}
+    meta = {"train": cfg.to_dict(), "s_ref": data.s_ref, "hands": hands_meta,
+            "encoder_digest": encoder_digest, "data_digest": data.digest(),
+            "sources": data.sources, "train_objects": list(split.train),
+            "eval_objects": list(split.evaluate), "annotation_free": annotation_free,
+            "init_from": relative_to_root(init_path, root) if init_path else None,
+            "steps_per_epoch": result.steps_per_epoch, "device": dev.type}
+    save_model(dst, result.model, diffusion, meta)
+    losses_path = param(params, "train.losses", Path, root=root)
+    header = list(LOG_COLUMNS) + [f"loss_{h}" for h in result.hands]
+    with atomic_path(losses_path) as tmp:
+        lines = ["\t".join(header)]
+        for row in hist:
+            lines.append("\t".join(str(int(v)) if k == 0 else ("" if math.isnan(v) else f"{v:.6g}")
+                                   for k, v in enumerate(row)))
+        tmp.write_text("\n".join(lines) + "\n")
+    metrics = {"steps": cfg.steps, "gt_grasps": int(len(data.gt_hand)),
+               "prior_hands": len(data.prior_poses), "parameters": count_parameters(result.model),
+               "seconds": round(result.seconds, 1), "loss_last100": final,
+               "per_hand_loss_last100": {
+                   h: (float(np.nanmean(tail[:, len(LOG_COLUMNS) + i]))
+                       if np.isfinite(tail[:, len(LOG_COLUMNS) + i]).any() else None)
+                   for i, h in enumerate(result.hands)}}
+    with atomic_path(param(params, "train.metrics", Path, root=root)) as tmp:
+        tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    resume.unlink(missing_ok=True)
+    echo(f"  {count_parameters(result.model):,} parameters; loss (last 100 steps) "
+         f"{final['loss']:.4f}: GT {final['loss_gt'] if final['loss_gt'] is not None else '-'}, "
+         f"prior {final['loss_prior'] if final['loss_prior'] is not None else '-'}; "
+         f"{result.seconds:.0f} s training, {time.perf_counter() - t0:.0f} s total → {dst}")

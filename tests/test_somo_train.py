@@ -1,0 +1,312 @@
+"""SOMO's training examples, trainer and sampler through the real stages, on a small real project:
+the generated jaw gripper's grasps of a 4 cm box simulated by the filter (the GT path), the
+generated three-finger hand in the prior path only (annotation-free), real prior stores and
+embeddings.
+
+The shape encoder here is a tiny *random-initialised* checkpoint: what these tests check is the
+mechanics (normalisation, padding, determinism, resume, the output file, bad input), which do not
+depend on the encoder's training. What the model learns is measured by ``bench/somo.py`` and
+tests/test_somo_learning.py.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+import yaml
+from cli import assert_ok, assert_one_error, run
+from safetensors.torch import load_file
+from stage_project import REPO, build_project
+
+from pipeline.grasps.store import read_grasps, write_grasps
+from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.store import read_hand
+from pipeline.shape.checkpoint import save_checkpoint
+from pipeline.shape.embedding_store import read_object_embedding
+from pipeline.shape.encoder import ShapeVAE, preset
+from pipeline.somo.dataset import (
+    ROTATION_SCALE,
+    build_training_set,
+    draw_batch,
+    split_objects,
+)
+from schemas.grasps import SAMPLE_COLUMN_NAMES
+
+JAW, THREE = "gen_parallel_jaw", "gen_three_finger"
+BOX, SPHERE, CYL = "somo+box_4cm", "somo+sphere_4cm", "somo+cylinder_4cm"
+# the jaw's pads at x = ±(0.04 − q) around z = 0.095 (palm frame); the 4 cm box centred at
+# (0, 0, 0.02): root_t = (0, 0, −0.075) puts it between the pads, q = 0.0175 just short of them
+ROOT_T = np.array([0.0, 0.0, -0.075])
+
+
+def _params(root: Path, **train) -> dict:
+    p = yaml.safe_load((REPO / "params.yaml").read_text())
+    p["prior"]["n"] = 600
+    p["embed"].update(partial_views=2, object_points=512, object_tokens=16, link_tokens=16,
+                      object_subsets=2)
+    p["filter"]["workers"] = 1
+    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None)
+    p["train"]["config"].update(steps=12, batch_size=8, checkpoint_every=4, lr=1e-3)
+    p["train"].update(train)
+    p["sample"].update(n=2)
+    p["sample"]["config"].update(steps=8, batch_size=64)
+    return p
+
+
+def _in(root: Path, *args):
+    old = Path.cwd()
+    os.chdir(root)
+    try:
+        return run(*args)
+    finally:
+        os.chdir(old)
+
+
+def _jaw_grasps(root: Path) -> Path:
+    """Jaw grasps of the box (pads just short of its faces, shifted a little), through the
+    filter: the stable ones are the GT path."""
+    sh = read_hand(root / "artifacts" / "hands.zarr", JAW)
+    shifts = [(-0.001, 0.0), (0.0, 0.0), (0.001, 0.0), (0.0, 0.002), (0.0, -0.002), (0.0005, 0.001)]
+    T = np.tile(np.eye(4), (len(shifts), 1, 1))
+    T[:, :3, 3] = ROOT_T
+    T[:, 0, 3] += [dx for dx, _ in shifts]
+    T[:, 1, 3] += [dy for _, dy in shifts]
+    q = np.full((len(shifts), 2), 0.0175)
+    src = root / "artifacts" / "jaw_grasps.parquet"
+    write_grasps(grasp_table(JAW, BOX, T, q, source="test", source_format="synth",
+                             version="test"), src, {JAW: hand_meta(sh)})
+    assert_ok(_in(root, "filter", "--grasps", src, "--out", "artifacts/filter/grasps.parquet"))
+    return root / "artifacts" / "filter" / "grasps.parquet"
+
+
+@pytest.fixture(scope="module")
+def project(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("somo") / "proj"
+    build_project(root, params=yaml.safe_dump(_params(root)), hands=[JAW, THREE],
+                  objects=["somo/box_4cm", "somo/sphere_4cm", "somo/cylinder_4cm"],
+                  n_points=128, object_points=8192)
+    torch.manual_seed(0)
+    save_checkpoint(root / "artifacts" / "encoder" / "encoder.safetensors",
+                    ShapeVAE(preset("tiny"), decoder=False), encoder_only=True)
+    assert_ok(_in(root, "prior"))
+    assert_ok(_in(root, "embed"))
+    filtered = _jaw_grasps(root)
+    assert pq.read_table(filtered).column("stable").to_pylist().count(True) >= 4
+    return root
+
+
+def _set_params(root: Path, **train) -> None:
+    (root / "params.yaml").write_text(yaml.safe_dump(_params(root, **train)))
+
+
+def _data(root: Path):
+    a = root / "artifacts"
+    split = split_objects([BOX, CYL, SPHERE], eval_objects=[SPHERE])
+    return build_training_set(grasps=a / "filter" / "grasps.parquet", hands_store=a / "hands.zarr",
+                              embed_dir=a / "embed", prior_dir=a / "prior", split=split,
+                              annotation_free=[THREE], prior_hands=None)
+
+
+# --------------------------------------------------------------------------- examples
+
+
+def test_examples_are_normalised_by_the_conditioning_point_set(project):
+    data = _data(project)
+    assert data.hand_names == [JAW, THREE]
+    counts = data.counts()
+    stable = pq.read_table(project / "artifacts" / "filter" / "grasps.parquet").column(
+        "stable").to_pylist().count(True)
+    assert counts[JAW]["gt"] == stable and counts[THREE]["gt"] == 0     # annotation-free
+    assert counts[JAW]["prior"] == 600 and counts[THREE]["prior"] == 600
+    # s_ref = the median s_O of the training objects (box and cylinder, not the held-out sphere)
+    scales = [o.scale[0] for o in data.objects]
+    assert [o.object_id for o in data.objects] == [BOX, CYL]
+    assert data.s_ref == pytest.approx(float(np.median(scales)))
+    # every object offers the full cloud + the embed stage's seeded subsets
+    emb = read_object_embedding(project / "artifacts" / "embed" / "objects" / f"{BOX}.zarr")
+    assert emb.arrays["subset_tokens"].shape == (2, 16, 64)
+    assert data.objects[0].tokens.shape == (3, 16, 64)
+    # a GT example: FK of the stored grasp, then (t − c)/s and r/π with its token set's frame
+    sh = read_hand(project / "artifacts" / "hands.zarr", JAW)
+    kin = HandKinematics(sh.kinematic_spec(), dtype=torch.float64)
+    table, _ = read_grasps(project / "artifacts" / "filter" / "grasps.parquet")
+    row = table.filter(table.column("stable")).slice(0, 1)
+    T = np.eye(4)
+    T[:3, 3] = np.array(row.column("root_t").to_pylist()[0])
+    q = torch.tensor([row.column("q").to_pylist()[0]], dtype=torch.float64)
+    links = kin.link_poses(q, torch.as_tensor(T[None]), mimic=False)[0]
+    i = data.gt_ids.index(row.column("grasp_id")[0].as_py())
+    L = len(data.hands[0].link_names)
+    np.testing.assert_allclose(data.gt_t[i, :L], links[:, :3, 3].numpy(), atol=1e-6)
+    gen = torch.Generator().manual_seed(0)
+    batch = draw_batch(data, 6, 6, gen, p_uncond=0.0)
+    assert batch.pose.shape[0] == 12 and batch.link_mask.shape == batch.pose.shape[:2]
+    L_jaw, L_three = len(data.hands[0].link_names), len(data.hands[1].link_names)
+    assert batch.pose.shape[1] == max(L_jaw, L_three)
+    gt = batch.path == 0
+    assert batch.cond[gt].all() and not batch.cond[~gt].any()
+    assert (batch.object_tokens[~gt] == 0).all()
+    # the jaw's GT rows use its own links only; padding is zero and masked
+    assert (batch.link_mask[gt].sum(1) == L_jaw).all()
+    assert (batch.pose[~batch.link_mask] == 0).all()
+    o = data.objects[data.gt_object[i]]
+    t_norm = (data.gt_t[i, :L_jaw] - o.center[0]) / o.scale[0]
+    # s_O is appended to every object token (SOMO §3.2)
+    assert torch.allclose(batch.object_tokens[gt][:, :, -1],
+                          batch.object_tokens[gt][:, :1, -1].expand(-1, 16))
+    assert np.abs(t_norm).max() < 10 and np.abs(data.gt_r).max() <= ROTATION_SCALE + 1e-6
+    # prior examples sit at the origin, in units of s_ref
+    pr = batch.pose[~gt]
+    assert pr[..., :3].abs().max() < 0.5 / data.s_ref
+
+
+# --------------------------------------------------------------------------- trainer
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(path))
+
+
+def test_training_is_deterministic_and_writes_plots_metrics_and_digests(project):
+    _set_params(project)
+    assert_ok(_in(project, "train", "--out", "artifacts/train/a.safetensors"))
+    assert_ok(_in(project, "train", "--out", "artifacts/train/b.safetensors"))
+    a, b = (_weights(project / "artifacts" / "train" / f"{k}.safetensors") for k in "ab")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    from pipeline.somo.checkpoint import read_model_info
+    info = read_model_info(project / "artifacts" / "train" / "a.safetensors")
+    assert info.hands[JAW]["gt"] > 0 and info.hands[THREE]["annotation_free"]
+    assert info.meta["eval_objects"] == [SPHERE] and len(info.encoder_digest) == 64
+    assert info.meta["data_digest"] and info.hands[JAW]["content_hash"]
+    losses = (project / "artifacts" / "train" / "losses.tsv").read_text().splitlines()
+    assert losses[0].split("\t")[:4] == ["step", "loss", "loss_gt", "loss_prior"]
+    assert len(losses) == 13                                 # header + 12 steps
+    assert (project / "artifacts" / "train" / "metrics.json").is_file()
+
+
+def _train_cli(root: Path, out: str) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if k != "SOMO_ROOT"}
+    return subprocess.Popen([sys.executable, "-c", "from stages.cli import main; main()",
+                             "train", "--out", out], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_sigkill_mid_training_resumes_to_the_same_weights(project):
+    _set_params(project, config={**_params(project)["train"]["config"], "steps": 300,
+                                 "checkpoint_every": 20})
+    ref = _train_cli(project, "artifacts/train/full.safetensors")
+    assert ref.wait(timeout=600) == 0, ref.stderr.read()
+    resume_dir = project / ".cache" / "train"
+    assert not list(resume_dir.glob("*.safetensors"))          # removed once the model is written
+    p = _train_cli(project, "artifacts/train/killed.safetensors")
+    t0 = time.time()
+    while not list(resume_dir.glob("*.safetensors")) and time.time() - t0 < 300:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    assert list(resume_dir.glob("*.safetensors")), "no resume state was written"
+    assert not (project / "artifacts" / "train" / "killed.safetensors").exists()
+    again = _train_cli(project, "artifacts/train/killed.safetensors")
+    out, err = again.communicate(timeout=600)
+    assert again.returncode == 0, err
+    assert "resumed at step" in out
+    a, b = (_weights(project / "artifacts" / "train" / f"{k}.safetensors")
+            for k in ("full", "killed"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    _set_params(project)
+
+
+# --------------------------------------------------------------------------- sampler
+
+
+def test_sampled_grasps_are_a_grasps_file_the_filter_reads(project):
+    _set_params(project)
+    assert_ok(_in(project, "train"))
+    r = _in(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3")
+    assert_ok(r)
+    table, meta = read_grasps(project / "artifacts" / "sample" / "grasps.parquet",
+                              project / "artifacts" / "hands.zarr")
+    assert table.num_rows == 2 * 1 * 3                        # hands × eval objects × n
+    assert set(table.column("object").to_pylist()) == {SPHERE}
+    assert set(table.column("source_format").to_pylist()) == {"somo"}
+    assert set(SAMPLE_COLUMN_NAMES) <= set(table.column_names)
+    assert meta["sample"]["annotation_free"] == [THREE]
+    L = {h: len(read_hand(project / "artifacts" / "hands.zarr", h).attrs["link_names"])
+         for h in (JAW, THREE)}
+    for h, lp in zip(table.column("hand").to_pylist(), table.column("link_pose_pred").to_pylist()):
+        assert len(lp) == 6 * L[h]
+    assert all(np.isfinite(table.column("ik_position_error_mean").to_numpy()))
+    # the same seed → the same grasps
+    assert_ok(_in(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3", "--out",
+                  "artifacts/sample/again.parquet"))
+    again = pq.read_table(project / "artifacts" / "sample" / "again.parquet")
+    for c in ("q", "root_t", "root_quat", "link_pose_pred"):
+        assert again.column(c).to_pylist() == table.column(c).to_pylist(), c
+    # the filter reads it as it is
+    assert_ok(_in(project, "filter", "--grasps", "artifacts/sample/grasps.parquet", "--out",
+                  "artifacts/sample/filtered.parquet", "--no-dataset-mode"))
+    assert pq.read_table(project / "artifacts" / "sample" / "filtered.parquet").num_rows == 6
+
+
+def test_sample_bad_input_exits_2_with_one_line(project):
+    _set_params(project)
+    if not (project / "artifacts" / "train" / "model.safetensors").exists():
+        assert_ok(_in(project, "train"))
+    assert_one_error(_in(project, "sample", "--guidance", "nan"), "guidance")
+    assert_one_error(_in(project, "sample", "--steps", "0"), "steps")
+    assert_one_error(_in(project, "sample", "--hand", "no_such_hand"), "no_such_hand")
+    assert_one_error(_in(project, "sample", "--object", "somo+nothing"), "somo+nothing")
+    assert_one_error(_in(project, "sample", "--checkpoint", "artifacts/none.safetensors"),
+                     "none.safetensors")
+    # an object without embeddings
+    emb = project / "artifacts" / "embed" / "objects" / f"{CYL}.zarr"
+    moved = emb.with_name("moved.zarr")
+    emb.rename(moved)
+    try:
+        assert_one_error(_in(project, "sample", "--object", CYL), CYL)
+    finally:
+        moved.rename(emb)
+    # a checkpoint made for other embeddings: another encoder, another link-latent width
+    from pipeline.somo.checkpoint import read_model_info, save_model
+    from pipeline.somo.denoiser import SomoDenoiser
+    info = read_model_info(project / "artifacts" / "train" / "model.safetensors")
+    other = project / "artifacts" / "train" / "other_encoder.safetensors"
+    save_model(other, SomoDenoiser(info.denoiser), info.diffusion,
+               {**{k: v for k, v in info.meta.items() if k not in ("format", "denoiser",
+                                                                   "diffusion")},
+                "encoder_digest": "0" * 64})
+    assert_one_error(_in(project, "sample", "--checkpoint", other), "encoder")
+    wide = project / "artifacts" / "train" / "wide.safetensors"
+    cfg = type(info.denoiser)(**{**info.denoiser.to_dict(), "link_latent": 32})
+    save_model(wide, SomoDenoiser(cfg), info.diffusion,
+               {k: v for k, v in info.meta.items() if k not in ("format", "denoiser",
+                                                                "diffusion")})
+    assert_one_error(_in(project, "sample", "--checkpoint", wide), "link-latent")
+    # training: an annotation-free hand the store lacks; an unknown evaluation object
+    _set_params(project, annotation_free=["no_such_hand"])
+    assert_one_error(_in(project, "train"), "no_such_hand")
+    _set_params(project, eval_objects=["somo+nothing"])
+    assert_one_error(_in(project, "train"), "somo+nothing")
+    _set_params(project)
+
+
+def test_a_hand_the_checkpoint_never_saw_is_sampled_with_one_warning(project):
+    _set_params(project, prior_hands=[JAW], annotation_free=[])
+    assert_ok(_in(project, "train", "--out", "artifacts/train/jaw_only.safetensors"))
+    r = _in(project, "sample", "--checkpoint", "artifacts/train/jaw_only.safetensors",
+            "--out", "artifacts/sample/unseen.parquet")
+    assert_ok(r)
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
+    assert len(lines) == 1 and THREE in lines[0] and "train.init_from" in lines[0]
+    _set_params(project)
