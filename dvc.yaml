@@ -241,11 +241,44 @@ stages:
     outs:
       - artifacts/train/model.safetensors
     plots:
-      - artifacts/train/losses.tsv:
-          x: step
-          y: [loss_gt, loss_prior]
+      - artifacts/train/losses.tsv
     metrics:
       - artifacts/train/metrics.json
+
+  # The no-prior ablation (SOMO Fig. 4): the same training with λ = 0, so an annotation-free hand
+  # gets no training signal at all; evaluated on the annotation-free hands only.
+  train-noprior:
+    cmd: somo-data train --prior-weight 0 --out-dir artifacts/train_noprior
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - artifacts/prior
+      - artifacts/embed
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/shape
+      - pipeline/somo
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/train.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - embed.dir
+      - prior.dir
+      - train
+    outs:
+      - artifacts/train_noprior/model.safetensors
+    metrics:
+      - artifacts/train_noprior/metrics.json
+    plots:
+      - artifacts/train_noprior/losses.tsv
 
   # Grasps of every hand on the evaluation objects (never trained on): DDIM + guidance + IK.
   sample:
@@ -274,3 +307,103 @@ stages:
       - sample
     outs:
       - artifacts/sample/grasps.parquet
+
+  # The paper's tables on the held-out objects: the model over the guidance sweep, on partial
+  # clouds, the no-prior ablation (annotation-free hands), the synthesis baseline; every grasp
+  # through the stability test in evaluation mode.
+  evaluate:
+    cmd: somo-data evaluate
+    deps:
+      - artifacts/train/model.safetensors
+      - artifacts/train_noprior/model.safetensors
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - artifacts/embed
+      - data/hands
+      - pipeline/core
+      - pipeline/evaluation
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/physics
+      - pipeline/shape
+      - pipeline/somo
+      - pipeline/store
+      - pipeline/synthesis
+      - schemas
+      - stages/common.py
+      - stages/evaluate.py
+    params:
+      - seed
+      - hands.store
+      - hands.dir
+      - objects.store
+      - embed.dir
+      - sample
+      - filter.cache
+      - filter.hull_vertices
+      - filter.protocol
+      - augment.synthesis
+      - evaluate
+    outs:
+      - artifacts/evaluate/pairs.parquet
+      - artifacts/evaluate/grasps
+      - artifacts/evaluate/timings.json
+    metrics:
+      - artifacts/evaluate/metrics.json
+    plots:
+      - artifacts/evaluate/success.csv
+      - artifacts/evaluate/guidance.csv
+
+  # One self-contained HTML page: tables, plots, renders of sampled grasps.
+  report:
+    cmd: somo-data report
+    deps:
+      - artifacts/evaluate
+      - artifacts/train
+      - artifacts/train_noprior
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - data/hands
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/physics
+      - pipeline/report
+      - pipeline/shape
+      - pipeline/somo
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/report.py
+    params:
+      - hands.store
+      - hands.dir
+      - objects.store
+      - train.dir
+      - evaluate.dir
+      - report
+    outs:
+      - artifacts/report/index.html
+
+# `dvc plots show`: the curves of the files the stages write.
+plots:
+  - training loss per path:
+      template: linear
+      x: step
+      y:
+        artifacts/train/losses.tsv: [loss_gt, loss_prior]
+  - success per hand (held-out objects):
+      template: bar_horizontal
+      x: success_rate
+      y:
+        artifacts/evaluate/success.csv: hand
+  - guidance sweep:
+      template: scatter
+      x: guidance
+      y:
+        artifacts/evaluate/guidance.csv: success_rate
+

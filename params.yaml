@@ -116,9 +116,8 @@ embed:
   device: auto                 # auto (CUDA when present) | cpu | cuda
 
 train:                         # SOMO's denoiser (pipeline/somo/): GT path + morphology-prior path
-  out: artifacts/train/model.safetensors   # weights + configuration + digests of the inputs
-  losses: artifacts/train/losses.tsv       # loss per step (dvc plots)
-  metrics: artifacts/train/metrics.json    # final figures (dvc metrics)
+  dir: artifacts/train         # model.safetensors (weights + configuration + input digests),
+                               # losses.tsv (loss per step: dvc plots), metrics.json (dvc metrics)
   resume_dir: .cache/train     # resume states of runs in progress (a killed run continues)
   grasps: artifacts/filter/grasps.parquet  # its stable rows are the GT path ("" = prior only)
   split_file: ""               # {"train": [...], "validate": [...]} by object id; "" = eval_objects
@@ -160,3 +159,17 @@ sample:                        # grasps from the model (pipeline/somo/sampler.py
     guidance: 1.25             # classifier-free guidance scale s (the paper's)
     batch_size: 256
   ik: {}                       # pipeline/hands/ik.py IKConfig overrides (64 LM iterations, ...)
+
+evaluate:                      # the paper's tables on the held-out objects (pipeline/evaluation/)
+  dir: artifacts/evaluate      # pairs.parquet, grasps/<condition>.parquet, metrics.json, ...
+  n: 8                         # grasps per hand × object × condition (the paper: 100)
+  guidance: [0.75, 1.0, 1.25, 1.5, 2.0]   # the sweep (Table 3b); sample.config.guidance is the main one
+  partial_view: 0              # one-side partial clouds: the embed stage's view 0 (-1 = none)
+  noprior_checkpoint: artifacts/train_noprior/model.safetensors   # the ablation ("" = none)
+  synthesis: true              # the non-learned baseline: augment's optimiser on the same pairs
+  workers: 0                   # simulation / synthesis processes; 0 = every core
+
+report:                        # one self-contained HTML page (pipeline/report/)
+  out: artifacts/report/index.html
+  renders_per_hand: 2          # held-out objects rendered per hand (a success and a failure each)
+  render_size: 240             # pixels

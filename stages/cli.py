@@ -5,10 +5,12 @@ from __future__ import annotations
 import typer
 
 from stages import augment as augment_stage
+from stages import evaluate as evaluate_stage
 from stages import embed as embed_stage
 from stages import encoder as encoder_stage
 from stages import filter as filter_stage
 from stages import grasps, hands, objects, prior
+from stages import report as report_stage
 from stages import sample as sample_stage
 from stages import train as train_stage
 
@@ -26,6 +28,8 @@ app.add_typer(encoder_stage.app, name="encoder")
 app.command("embed")(embed_stage.embed)
 app.command("train")(train_stage.train_model)
 app.command("sample")(sample_stage.sample)
+app.command("evaluate")(evaluate_stage.evaluate_model)
+app.command("report")(report_stage.report)
 
 
 METAVARS = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "Path": "PATH", "bool": ""}

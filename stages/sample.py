@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-import pyarrow as pa
 import torch
 import typer
 
@@ -23,9 +22,8 @@ from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
-from pipeline.core.provenance import package_version
 from pipeline.grasps.store import write_grasps
-from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.grasps.table import hand_meta
 from pipeline.hands.ik import IKConfig
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.store import read_hand, require_hands
@@ -38,29 +36,9 @@ from pipeline.somo.dataset import (
     read_hand_tokens,
     read_object_token_sets,
 )
-from pipeline.somo.sampler import ObjectCondition, PairSamples, sample_grasps
+from pipeline.somo.sampler import ObjectCondition, sample_grasps, samples_table
 from pipeline.somo.schedule import DDPMSchedule
 from stages.common import context, echo, reports_errors, user_path, warn
-
-
-def sample_columns(s: PairSamples, cfg: SampleConfig, partial_view: int) -> dict[str, object]:
-    """The SAMPLE_COLUMNS of one pair's grasps (mm and degrees for the IK residuals)."""
-    n = len(s.q)
-    pos_mm, rot_deg = s.position_error * 1e3, np.degrees(s.rotation_error)
-    return {
-        "link_pose_pred": pa.array(s.link_pose.reshape(n, -1).tolist(), pa.list_(pa.float32())),
-        "ik_converged": pa.array(s.converged.astype(bool)),
-        "ik_iterations": pa.array(s.iterations.astype(np.int32)),
-        "ik_position_error_mean": pa.array(pos_mm.mean(1).astype(np.float32)),
-        "ik_position_error_max": pa.array(pos_mm.max(1).astype(np.float32)),
-        "ik_rotation_error_mean": pa.array(rot_deg.mean(1).astype(np.float32)),
-        "ik_rotation_error_max": pa.array(rot_deg.max(1).astype(np.float32)),
-        "guidance": pa.array(np.full(n, cfg.guidance, np.float32)),
-        "ddim_steps": pa.array(np.full(n, cfg.steps, np.int32)),
-        "partial_view": pa.array(np.full(n, partial_view, np.int32)),
-        "sample_seconds": pa.array(s.sample_seconds.astype(np.float32)),
-        "ik_seconds": pa.array(s.ik_seconds.astype(np.float32)),
-    }
 
 
 @reports_errors
@@ -151,12 +129,7 @@ def sample(hand: Annotated[list[str] | None, typer.Option(
          f"{'full clouds' if view < 0 else f'partial view {view}'}, {dev}")
     results = sample_grasps(model, DDPMSchedule(info.diffusion), tokens, kins, conditions,
                             pairs, n_, cfg, ik_cfg, gen)
-    version = package_version("somo-sample/1")
-    source = f"somo:{relative_to_root(ckpt, root)}"
-    table = pa.concat_tables([
-        grasp_table(r.hand, r.object_id, r.root_pose, r.q, source=source, source_format="somo",
-                    version=version, split="validate", extra=sample_columns(r, cfg, view))
-        for r in results])
+    table = samples_table(results, cfg, view, source=f"somo:{relative_to_root(ckpt, root)}")
     info_meta = {"sample": {"checkpoint": relative_to_root(ckpt, root), "n": n_,
                             "config": cfg.to_dict(), "partial_view": view, "seed": seed_,
                             "device": dev.type, "hands": hand_names, "objects": object_ids,

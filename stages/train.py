@@ -2,9 +2,9 @@
 
 Reads the filter output (its stable rows: the GT path), the prior stores (the prior path), the
 embeddings and the hands store (:mod:`pipeline.somo.dataset`), trains the denoiser
-(:mod:`pipeline.somo.train`) and writes the model checkpoint (``train.out``, safetensors with its
-configuration and the digests of what it was made from), the loss history (``train.losses``,
-TSV: ``dvc plots``) and ``train.metrics`` (JSON: ``dvc metrics``). A killed run resumes from its
+(:mod:`pipeline.somo.train`) and writes the model checkpoint (``model.safetensors`` with its
+configuration and the digests of what it was made from), the loss history (``losses.tsv``:
+``dvc plots``) and ``metrics.json`` (``dvc metrics``), all in ``train.dir``. A killed run resumes from its
 last resume state in ``train.resume_dir``.
 """
 
@@ -36,6 +36,8 @@ from pipeline.somo.denoiser import count_parameters
 from pipeline.somo.train import LOG_COLUMNS, train
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
 
+MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
+
 
 @reports_errors
 def train_model(
@@ -43,7 +45,11 @@ def train_model(
                                                        "train.config.steps]")] = None,
         init_from: Annotated[Path | None, typer.Option(
             help="fine-tune from this model checkpoint [params: train.init_from]")] = None,
-        out: Annotated[Path | None, typer.Option(help="model checkpoint [params: train.out]")]
+        prior_weight: Annotated[float | None, typer.Option(
+            help="λ of L = L_GT + λ L_noGT; 0 = the no-prior ablation "
+                 "[params: train.config.prior_weight]")] = None,
+        out_dir: Annotated[Path | None, typer.Option(
+            help="folder of model.safetensors, losses.tsv, metrics.json [params: train.dir]")]
         = None,
         device: Annotated[str | None, typer.Option(
             help="auto | cpu | cuda [params: train.device]")] = None,
@@ -55,7 +61,9 @@ def train_model(
     objects_store = param(params, "objects.store", Path, root=root)
     embed_dir = param(params, "embed.dir", Path, root=root)
     prior_dir = param(params, "prior.dir", Path, root=root)
-    dst = user_path(out, root) if out is not None else param(params, "train.out", Path, root=root)
+    out_d = user_path(out_dir, root) if out_dir is not None else param(params, "train.dir", Path,
+                                                                       root=root)
+    dst = out_d / MODEL_FILE
     grasps_s = param(params, "train.grasps", str, root=root)
     grasps = root / grasps_s if grasps_s else None
     split_s = param(params, "train.split_file", str, root=root)
@@ -67,6 +75,8 @@ def train_model(
     over = {"seed": param(params, "seed", int, root=root)}
     if steps is not None:
         over["steps"] = steps
+    if prior_weight is not None:
+        over["prior_weight"] = prior_weight
     cfg = config_from_params(TrainConfig, params, "train.config", root=root, overrides=over)
     diffusion = config_from_params(DiffusionConfig, params, "train.diffusion", root=root)
     dev = pick_device(device or param(params, "train.device", str, root=root))
@@ -143,7 +153,7 @@ def train_model(
             "init_from": relative_to_root(init_path, root) if init_path else None,
             "steps_per_epoch": result.steps_per_epoch, "device": dev.type}
     save_model(dst, result.model, diffusion, meta)
-    losses_path = param(params, "train.losses", Path, root=root)
+    losses_path = out_d / LOSSES_FILE
     header = list(LOG_COLUMNS) + [f"loss_{h}" for h in result.hands]
     with atomic_path(losses_path) as tmp:
         lines = ["\t".join(header)]
@@ -158,7 +168,7 @@ def train_model(
                    h: (float(np.nanmean(tail[:, len(LOG_COLUMNS) + i]))
                        if np.isfinite(tail[:, len(LOG_COLUMNS) + i]).any() else None)
                    for i, h in enumerate(result.hands)}}
-    with atomic_path(param(params, "train.metrics", Path, root=root)) as tmp:
+    with atomic_path(out_d / METRICS_FILE) as tmp:
         tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     resume.unlink(missing_ok=True)
     echo(f"  {count_parameters(result.model):,} parameters; loss (last 100 steps) "

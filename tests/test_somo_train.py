@@ -5,8 +5,7 @@ embeddings.
 
 The shape encoder here is a tiny *random-initialised* checkpoint: what these tests check is the
 mechanics (normalisation, padding, determinism, resume, the output file, bad input), which do not
-depend on the encoder's training. What the model learns is measured by ``bench/somo.py`` and
-tests/test_somo_learning.py.
+depend on the encoder's training. What the model learns is measured by ``bench/somo.py``.
 """
 
 from __future__ import annotations
@@ -22,18 +21,24 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-import yaml
-from cli import assert_ok, assert_one_error, run
+from cli import assert_ok, assert_one_error
 from safetensors.torch import load_file
-from stage_project import REPO, build_project
+from somo_project import (
+    BOX,
+    CYL,
+    JAW,
+    SPHERE,
+    THREE,
+    build_somo_project,
+    in_project,
+    set_params,
+    somo_params,
+)
 
-from pipeline.grasps.store import read_grasps, write_grasps
-from pipeline.grasps.table import grasp_table, hand_meta
+from pipeline.grasps.store import read_grasps
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.store import read_hand
-from pipeline.shape.checkpoint import save_checkpoint
 from pipeline.shape.embedding_store import read_object_embedding
-from pipeline.shape.encoder import ShapeVAE, preset
 from pipeline.somo.dataset import (
     ROTATION_SCALE,
     build_training_set,
@@ -42,71 +47,10 @@ from pipeline.somo.dataset import (
 )
 from schemas.grasps import SAMPLE_COLUMN_NAMES
 
-JAW, THREE = "gen_parallel_jaw", "gen_three_finger"
-BOX, SPHERE, CYL = "somo+box_4cm", "somo+sphere_4cm", "somo+cylinder_4cm"
-# the jaw's pads at x = ±(0.04 − q) around z = 0.095 (palm frame); the 4 cm box centred at
-# (0, 0, 0.02): root_t = (0, 0, −0.075) puts it between the pads, q = 0.0175 just short of them
-ROOT_T = np.array([0.0, 0.0, -0.075])
-
-
-def _params(root: Path, **train) -> dict:
-    p = yaml.safe_load((REPO / "params.yaml").read_text())
-    p["prior"]["n"] = 600
-    p["embed"].update(partial_views=2, object_points=512, object_tokens=16, link_tokens=16,
-                      object_subsets=2)
-    p["filter"]["workers"] = 1
-    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None)
-    p["train"]["config"].update(steps=12, batch_size=8, checkpoint_every=4, lr=1e-3)
-    p["train"].update(train)
-    p["sample"].update(n=2)
-    p["sample"]["config"].update(steps=8, batch_size=64)
-    return p
-
-
-def _in(root: Path, *args):
-    old = Path.cwd()
-    os.chdir(root)
-    try:
-        return run(*args)
-    finally:
-        os.chdir(old)
-
-
-def _jaw_grasps(root: Path) -> Path:
-    """Jaw grasps of the box (pads just short of its faces, shifted a little), through the
-    filter: the stable ones are the GT path."""
-    sh = read_hand(root / "artifacts" / "hands.zarr", JAW)
-    shifts = [(-0.001, 0.0), (0.0, 0.0), (0.001, 0.0), (0.0, 0.002), (0.0, -0.002), (0.0005, 0.001)]
-    T = np.tile(np.eye(4), (len(shifts), 1, 1))
-    T[:, :3, 3] = ROOT_T
-    T[:, 0, 3] += [dx for dx, _ in shifts]
-    T[:, 1, 3] += [dy for _, dy in shifts]
-    q = np.full((len(shifts), 2), 0.0175)
-    src = root / "artifacts" / "jaw_grasps.parquet"
-    write_grasps(grasp_table(JAW, BOX, T, q, source="test", source_format="synth",
-                             version="test"), src, {JAW: hand_meta(sh)})
-    assert_ok(_in(root, "filter", "--grasps", src, "--out", "artifacts/filter/grasps.parquet"))
-    return root / "artifacts" / "filter" / "grasps.parquet"
-
 
 @pytest.fixture(scope="module")
 def project(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("somo") / "proj"
-    build_project(root, params=yaml.safe_dump(_params(root)), hands=[JAW, THREE],
-                  objects=["somo/box_4cm", "somo/sphere_4cm", "somo/cylinder_4cm"],
-                  n_points=128, object_points=8192)
-    torch.manual_seed(0)
-    save_checkpoint(root / "artifacts" / "encoder" / "encoder.safetensors",
-                    ShapeVAE(preset("tiny"), decoder=False), encoder_only=True)
-    assert_ok(_in(root, "prior"))
-    assert_ok(_in(root, "embed"))
-    filtered = _jaw_grasps(root)
-    assert pq.read_table(filtered).column("stable").to_pylist().count(True) >= 4
-    return root
-
-
-def _set_params(root: Path, **train) -> None:
-    (root / "params.yaml").write_text(yaml.safe_dump(_params(root, **train)))
+    return build_somo_project(tmp_path_factory.mktemp("somo") / "proj")
 
 
 def _data(root: Path):
@@ -178,37 +122,37 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 
 
 def test_training_is_deterministic_and_writes_plots_metrics_and_digests(project):
-    _set_params(project)
-    assert_ok(_in(project, "train", "--out", "artifacts/train/a.safetensors"))
-    assert_ok(_in(project, "train", "--out", "artifacts/train/b.safetensors"))
-    a, b = (_weights(project / "artifacts" / "train" / f"{k}.safetensors") for k in "ab")
+    set_params(project)
+    assert_ok(in_project(project, "train", "--out-dir", "artifacts/train_a"))
+    assert_ok(in_project(project, "train", "--out-dir", "artifacts/train_b"))
+    a, b = (_weights(project / "artifacts" / f"train_{k}" / "model.safetensors") for k in "ab")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     from pipeline.somo.checkpoint import read_model_info
-    info = read_model_info(project / "artifacts" / "train" / "a.safetensors")
+    info = read_model_info(project / "artifacts" / "train_a" / "model.safetensors")
     assert info.hands[JAW]["gt"] > 0 and info.hands[THREE]["annotation_free"]
     assert info.meta["eval_objects"] == [SPHERE] and len(info.encoder_digest) == 64
     assert info.meta["data_digest"] and info.hands[JAW]["content_hash"]
-    losses = (project / "artifacts" / "train" / "losses.tsv").read_text().splitlines()
+    losses = (project / "artifacts" / "train_a" / "losses.tsv").read_text().splitlines()
     assert losses[0].split("\t")[:4] == ["step", "loss", "loss_gt", "loss_prior"]
     assert len(losses) == 13                                 # header + 12 steps
-    assert (project / "artifacts" / "train" / "metrics.json").is_file()
+    assert (project / "artifacts" / "train_a" / "metrics.json").is_file()
 
 
-def _train_cli(root: Path, out: str) -> subprocess.Popen:
+def _train_cli(root: Path, out_dir: str) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "SOMO_ROOT"}
     return subprocess.Popen([sys.executable, "-c", "from stages.cli import main; main()",
-                             "train", "--out", out], cwd=root, env=env,
+                             "train", "--out-dir", out_dir], cwd=root, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def test_sigkill_mid_training_resumes_to_the_same_weights(project):
-    _set_params(project, config={**_params(project)["train"]["config"], "steps": 300,
+    set_params(project, config={**somo_params()["train"]["config"], "steps": 300,
                                  "checkpoint_every": 20})
-    ref = _train_cli(project, "artifacts/train/full.safetensors")
+    ref = _train_cli(project, "artifacts/train_full")
     assert ref.wait(timeout=600) == 0, ref.stderr.read()
     resume_dir = project / ".cache" / "train"
     assert not list(resume_dir.glob("*.safetensors"))          # removed once the model is written
-    p = _train_cli(project, "artifacts/train/killed.safetensors")
+    p = _train_cli(project, "artifacts/train_killed")
     t0 = time.time()
     while not list(resume_dir.glob("*.safetensors")) and time.time() - t0 < 300:
         time.sleep(0.05)
@@ -216,24 +160,24 @@ def test_sigkill_mid_training_resumes_to_the_same_weights(project):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert list(resume_dir.glob("*.safetensors")), "no resume state was written"
-    assert not (project / "artifacts" / "train" / "killed.safetensors").exists()
-    again = _train_cli(project, "artifacts/train/killed.safetensors")
+    assert not (project / "artifacts" / "train_killed" / "model.safetensors").exists()
+    again = _train_cli(project, "artifacts/train_killed")
     out, err = again.communicate(timeout=600)
     assert again.returncode == 0, err
     assert "resumed at step" in out
-    a, b = (_weights(project / "artifacts" / "train" / f"{k}.safetensors")
+    a, b = (_weights(project / "artifacts" / f"train_{k}" / "model.safetensors")
             for k in ("full", "killed"))
     assert all(torch.equal(a[k], b[k]) for k in a)
-    _set_params(project)
+    set_params(project)
 
 
 # --------------------------------------------------------------------------- sampler
 
 
 def test_sampled_grasps_are_a_grasps_file_the_filter_reads(project):
-    _set_params(project)
-    assert_ok(_in(project, "train"))
-    r = _in(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3")
+    set_params(project)
+    assert_ok(in_project(project, "train"))
+    r = in_project(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3")
     assert_ok(r)
     table, meta = read_grasps(project / "artifacts" / "sample" / "grasps.parquet",
                               project / "artifacts" / "hands.zarr")
@@ -248,33 +192,33 @@ def test_sampled_grasps_are_a_grasps_file_the_filter_reads(project):
         assert len(lp) == 6 * L[h]
     assert all(np.isfinite(table.column("ik_position_error_mean").to_numpy()))
     # the same seed → the same grasps
-    assert_ok(_in(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3", "--out",
+    assert_ok(in_project(project, "sample", "--hand", JAW, "--hand", THREE, "--n", "3", "--out",
                   "artifacts/sample/again.parquet"))
     again = pq.read_table(project / "artifacts" / "sample" / "again.parquet")
     for c in ("q", "root_t", "root_quat", "link_pose_pred"):
         assert again.column(c).to_pylist() == table.column(c).to_pylist(), c
     # the filter reads it as it is
-    assert_ok(_in(project, "filter", "--grasps", "artifacts/sample/grasps.parquet", "--out",
+    assert_ok(in_project(project, "filter", "--grasps", "artifacts/sample/grasps.parquet", "--out",
                   "artifacts/sample/filtered.parquet", "--no-dataset-mode"))
     assert pq.read_table(project / "artifacts" / "sample" / "filtered.parquet").num_rows == 6
 
 
 def test_sample_bad_input_exits_2_with_one_line(project):
-    _set_params(project)
+    set_params(project)
     if not (project / "artifacts" / "train" / "model.safetensors").exists():
-        assert_ok(_in(project, "train"))
-    assert_one_error(_in(project, "sample", "--guidance", "nan"), "guidance")
-    assert_one_error(_in(project, "sample", "--steps", "0"), "steps")
-    assert_one_error(_in(project, "sample", "--hand", "no_such_hand"), "no_such_hand")
-    assert_one_error(_in(project, "sample", "--object", "somo+nothing"), "somo+nothing")
-    assert_one_error(_in(project, "sample", "--checkpoint", "artifacts/none.safetensors"),
+        assert_ok(in_project(project, "train"))
+    assert_one_error(in_project(project, "sample", "--guidance", "nan"), "guidance")
+    assert_one_error(in_project(project, "sample", "--steps", "0"), "steps")
+    assert_one_error(in_project(project, "sample", "--hand", "no_such_hand"), "no_such_hand")
+    assert_one_error(in_project(project, "sample", "--object", "somo+nothing"), "somo+nothing")
+    assert_one_error(in_project(project, "sample", "--checkpoint", "artifacts/none.safetensors"),
                      "none.safetensors")
     # an object without embeddings
     emb = project / "artifacts" / "embed" / "objects" / f"{CYL}.zarr"
     moved = emb.with_name("moved.zarr")
     emb.rename(moved)
     try:
-        assert_one_error(_in(project, "sample", "--object", CYL), CYL)
+        assert_one_error(in_project(project, "sample", "--object", CYL), CYL)
     finally:
         moved.rename(emb)
     # a checkpoint made for other embeddings: another encoder, another link-latent width
@@ -286,27 +230,27 @@ def test_sample_bad_input_exits_2_with_one_line(project):
                {**{k: v for k, v in info.meta.items() if k not in ("format", "denoiser",
                                                                    "diffusion")},
                 "encoder_digest": "0" * 64})
-    assert_one_error(_in(project, "sample", "--checkpoint", other), "encoder")
+    assert_one_error(in_project(project, "sample", "--checkpoint", other), "encoder")
     wide = project / "artifacts" / "train" / "wide.safetensors"
     cfg = type(info.denoiser)(**{**info.denoiser.to_dict(), "link_latent": 32})
     save_model(wide, SomoDenoiser(cfg), info.diffusion,
                {k: v for k, v in info.meta.items() if k not in ("format", "denoiser",
                                                                 "diffusion")})
-    assert_one_error(_in(project, "sample", "--checkpoint", wide), "link-latent")
+    assert_one_error(in_project(project, "sample", "--checkpoint", wide), "link-latent")
     # training: an annotation-free hand the store lacks; an unknown evaluation object
-    _set_params(project, annotation_free=["no_such_hand"])
-    assert_one_error(_in(project, "train"), "no_such_hand")
-    _set_params(project, eval_objects=["somo+nothing"])
-    assert_one_error(_in(project, "train"), "somo+nothing")
-    _set_params(project)
+    set_params(project, annotation_free=["no_such_hand"])
+    assert_one_error(in_project(project, "train"), "no_such_hand")
+    set_params(project, eval_objects=["somo+nothing"])
+    assert_one_error(in_project(project, "train"), "somo+nothing")
+    set_params(project)
 
 
 def test_a_hand_the_checkpoint_never_saw_is_sampled_with_one_warning(project):
-    _set_params(project, prior_hands=[JAW], annotation_free=[])
-    assert_ok(_in(project, "train", "--out", "artifacts/train/jaw_only.safetensors"))
-    r = _in(project, "sample", "--checkpoint", "artifacts/train/jaw_only.safetensors",
+    set_params(project, prior_hands=[JAW], annotation_free=[])
+    assert_ok(in_project(project, "train", "--out-dir", "artifacts/train_jaw"))
+    r = in_project(project, "sample", "--checkpoint", "artifacts/train_jaw/model.safetensors",
             "--out", "artifacts/sample/unseen.parquet")
     assert_ok(r)
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
     assert len(lines) == 1 and THREE in lines[0] and "train.init_from" in lines[0]
-    _set_params(project)
+    set_params(project)

@@ -14,9 +14,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import pyarrow as pa
 import torch
 
+from pipeline.core.provenance import package_version
 from pipeline.geometry.rotations import vec_to_pose
+from pipeline.grasps.table import grasp_table
 from pipeline.hands.ik import IKConfig, solve_ik
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.somo.config import SampleConfig
@@ -127,3 +130,33 @@ def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandT
                 rotation_error=res.rotation_error[sl].detach().cpu().double().numpy(),
                 sample_seconds=secs[p * n:(p + 1) * n], ik_seconds=np.full(n, ik_secs))
     return results  # type: ignore[return-value]
+
+
+def sample_columns(s: PairSamples, cfg: SampleConfig, partial_view: int) -> dict[str, object]:
+    """The SAMPLE_COLUMNS of one pair's grasps (mm and degrees for the IK residuals)."""
+    n = len(s.q)
+    pos_mm, rot_deg = s.position_error * 1e3, np.degrees(s.rotation_error)
+    return {
+        "link_pose_pred": pa.array(s.link_pose.reshape(n, -1).tolist(), pa.list_(pa.float32())),
+        "ik_converged": pa.array(s.converged.astype(bool)),
+        "ik_iterations": pa.array(s.iterations.astype(np.int32)),
+        "ik_position_error_mean": pa.array(pos_mm.mean(1).astype(np.float32)),
+        "ik_position_error_max": pa.array(pos_mm.max(1).astype(np.float32)),
+        "ik_rotation_error_mean": pa.array(rot_deg.mean(1).astype(np.float32)),
+        "ik_rotation_error_max": pa.array(rot_deg.max(1).astype(np.float32)),
+        "guidance": pa.array(np.full(n, cfg.guidance, np.float32)),
+        "ddim_steps": pa.array(np.full(n, cfg.steps, np.int32)),
+        "partial_view": pa.array(np.full(n, partial_view, np.int32)),
+        "sample_seconds": pa.array(s.sample_seconds.astype(np.float32)),
+        "ik_seconds": pa.array(s.ik_seconds.astype(np.float32)),
+    }
+
+
+def samples_table(results: list[PairSamples], cfg: SampleConfig, partial_view: int, *,
+                  source: str, split: str = "validate") -> pa.Table:
+    """Sampled grasps as one grasps table (``source_format`` somo) with the SAMPLE_COLUMNS."""
+    version = package_version("somo-sample/1")
+    return pa.concat_tables([
+        grasp_table(r.hand, r.object_id, r.root_pose, r.q, source=source, source_format="somo",
+                    version=version, split=split, extra=sample_columns(r, cfg, partial_view))
+        for r in results])

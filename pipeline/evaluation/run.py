@@ -1,0 +1,242 @@
+"""Running an evaluation: grasps of every hand × evaluation object under each condition, through
+the stability test (evaluation mode), into the figures of :mod:`pipeline.evaluation.metrics`.
+
+Conditions (SOMO Tables 2–5): the model on full object clouds at each guidance scale of the
+sweep, on one-side partial clouds at the main scale, the no-prior ablation model (for the
+annotation-free hands), and the project's own grasp synthesis (the DFC-family optimiser,
+``augment``) as the non-learned baseline. Every condition draws from its own seeded generator,
+so a rerun with the same checkpoints and seed gives the same grasps and the same verdicts.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from pipeline.core.seeding import digest_seed
+from pipeline.evaluation.metrics import GroupMetrics, group_metrics
+from pipeline.grasps.table import grasp_table
+from pipeline.hands.ik import IKConfig
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.store import StoredHand
+from pipeline.physics.filter import filter_table, finish
+from pipeline.physics.pair_assets import PhysicsAssets
+from pipeline.physics.stability import Protocol
+from pipeline.somo.config import SampleConfig
+from pipeline.somo.dataset import HandTokens, ObjectTokenSets, condition_tokens
+from pipeline.somo.denoiser import SomoDenoiser
+from pipeline.somo.sampler import ObjectCondition, sample_grasps, samples_table
+from pipeline.somo.schedule import DDPMSchedule
+from pipeline.synthesis.optimize import SynthesisConfig
+from pipeline.synthesis.pairs import PairTask, pair_seed, run_pairs
+
+SYNTHESIS, MODEL = "synthesis", "model"
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One evaluation condition. ``name``: its label in the tables (``full``, ``partial``,
+    ``guidance``, ``no-prior``, ``synthesis``); ``model``: which checkpoint (``main`` |
+    ``noprior``; empty for synthesis); ``guidance``: s; ``partial_view``: −1 = full clouds;
+    ``hands``: only these hands (None: every evaluated hand)."""
+
+    name: str
+    model: str
+    guidance: float
+    partial_view: int = -1
+    hands: tuple[str, ...] | None = None
+
+    @property
+    def key(self) -> str:
+        """A unique, file-name-safe id: ``full-s1.25`` (the main model on full clouds at
+        s = 1.25), ``partial0-s1.25``, ``noprior-s1.25``, ``synthesis``."""
+        if self.model == "":
+            return self.name
+        view = "full" if self.partial_view < 0 else f"partial{self.partial_view}"
+        if self.model != "main":
+            view = self.model
+        return f"{view}-s{self.guidance:g}"
+
+
+def conditions(*, main_guidance: float, sweep: list[float], partial_view: int | None,
+               noprior_hands: list[str] | None, synthesis: bool) -> list[Condition]:
+    """The conditions of one evaluation, main first."""
+    out = [Condition("full", "main", main_guidance)]
+    out += [Condition("guidance", "main", s) for s in sweep if s != main_guidance]
+    if partial_view is not None and partial_view >= 0:
+        out.append(Condition("partial", "main", main_guidance, partial_view))
+    if noprior_hands:
+        out.append(Condition("no-prior", "noprior", main_guidance, -1, tuple(noprior_hands)))
+    if synthesis:
+        out.append(Condition(SYNTHESIS, "", 0.0))
+    return out
+
+
+@dataclass
+class EvalHand:
+    """One evaluated hand: its store entry, tokens, kinematics, and whether it is
+    annotation-free for the main model."""
+
+    name: str
+    stored: StoredHand
+    tokens: HandTokens
+    kin: HandKinematics
+    annotation_free: bool
+
+
+def object_conditions(sets: list[ObjectTokenSets], view: int) -> list[ObjectCondition]:
+    """Each object's full cloud (view −1) or partial view ``view`` as a sampling condition."""
+    out = []
+    for s in sets:
+        if view < 0:
+            out.append(ObjectCondition(s.object_id, condition_tokens(s.tokens[0], s.scale[0]),
+                                       s.center[0], float(s.scale[0])))
+        else:
+            out.append(ObjectCondition(s.object_id,
+                                       condition_tokens(s.partial_tokens[view],
+                                                        s.partial_scale[view]),
+                                       s.partial_center[view], float(s.partial_scale[view])))
+    return out
+
+
+def model_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[EvalHand],
+                 sets: list[ObjectTokenSets], cond: Condition, n: int, cfg: SampleConfig,
+                 ik: IKConfig, seed: int) -> pa.Table:
+    """``n`` sampled grasps per hand × object under ``cond`` (a grasps table with the sampling
+    columns)."""
+    cfg = SampleConfig(steps=cfg.steps, eta=cfg.eta, guidance=cond.guidance,
+                       batch_size=cfg.batch_size)
+    objs = object_conditions(sets, cond.partial_view)
+    pairs = [(i, j) for i in range(len(hands)) for j in range(len(objs))]
+    gen = torch.Generator().manual_seed(digest_seed(seed, cond.key) & (2 ** 63 - 1))
+    res = sample_grasps(model, schedule, [h.tokens for h in hands], [h.kin for h in hands],
+                        objs, pairs, n, cfg, ik, gen)
+    return samples_table(res, cfg, cond.partial_view, source=f"evaluate:{cond.key}")
+
+
+def synthesis_grasps(hands: list[EvalHand], objects: list[str], n: int, *, hands_store: Path,
+                     objects_store: Path, config: SynthesisConfig, seed: int, workers: int
+                     ) -> tuple[pa.Table, np.ndarray]:
+    """The optimisation baseline: ``n`` synthesised grasps per hand × object, and each grasp's
+    synthesis seconds (its pair's time shared equally)."""
+    tasks = [PairTask(str(hands_store), str(objects_store), h.name, o, n, config,
+                      pair_seed(seed, h.name, o), "cpu") for h in hands for o in objects]
+    results = run_pairs(tasks, min(workers, len(tasks)))
+    tables, secs = [], []
+    for r in results:
+        tables.append(grasp_table(r.hand, r.object_id, r.result.root_pose, r.result.q,
+                                  source="evaluate:synthesis", source_format="synth",
+                                  version="evaluate", split="validate"))
+        secs.append(np.full(len(r.result.q), r.seconds / max(1, len(r.result.q))))
+    return pa.concat_tables(tables), np.concatenate(secs)
+
+
+def simulate_grasps(table: pa.Table, assets: PhysicsAssets, protocol: Protocol, *, out_path: Path,
+                workers: int, chunk: int = 32) -> pa.Table:
+    """The stability test of every row in evaluation mode (no drift rule): ``table`` + the
+    filter columns. Resumable through the parts beside ``out_path``."""
+    run = filter_table(table, assets, protocol, out_path=out_path,
+                       selection={"evaluate": out_path.name}, chunk=chunk, workers=workers,
+                       dataset_mode=False)
+    finish(out_path)
+    return run.result
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the evaluation tables: a (hand, object | ``all``, condition) and its
+    figures."""
+
+    hand: str
+    object_id: str
+    condition: str
+    key: str
+    guidance: float
+    partial_view: int
+    annotation_free: bool
+    metrics: GroupMetrics
+
+
+def rows_of(filtered: pa.Table, hands: list[EvalHand], cond: Condition,
+            seconds: np.ndarray | None = None) -> list[Row]:
+    """Per (hand, object) and per hand (``object_id`` = ``all``) figures of one condition."""
+    out = []
+    hand_col = np.asarray(filtered.column("hand").to_pylist())
+    obj_col = np.asarray(filtered.column("object").to_pylist())
+    for h in hands:
+        dof = [h.stored.attrs["joint_names"].index(n) for n in h.kin.spec.dof_names]
+        types = list(h.stored.attrs["joint_types"])
+        m = hand_col == h.name
+        if not m.any():
+            continue
+        for o in [*sorted(set(obj_col[m].tolist())), "all"]:
+            sel = m if o == "all" else m & (obj_col == o)
+            idx = np.flatnonzero(sel)
+            sub = filtered.take(pa.array(idx))
+            out.append(Row(h.name, o, cond.name, cond.key, cond.guidance, cond.partial_view,
+                           h.annotation_free,
+                           group_metrics(sub, types, dof,
+                                         None if seconds is None else seconds[idx])))
+    return out
+
+
+def rows_table(rows: list[Row]) -> pa.Table:
+    """The rows as one table: identity columns + every :class:`GroupMetrics` field."""
+    cols: dict[str, list] = {"hand": [], "object": [], "condition": [], "key": [],
+                             "guidance": [], "partial_view": [], "annotation_free": []}
+    fields = list(rows[0].metrics.to_dict()) if rows else []
+    for f in fields:
+        cols[f] = []
+    for r in rows:
+        cols["hand"].append(r.hand)
+        cols["object"].append(r.object_id)
+        cols["condition"].append(r.condition)
+        cols["key"].append(r.key)
+        cols["guidance"].append(r.guidance)
+        cols["partial_view"].append(r.partial_view)
+        cols["annotation_free"].append(r.annotation_free)
+        for f, v in r.metrics.to_dict().items():
+            cols[f].append(v)
+    return pa.table(cols)
+
+
+def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule],
+             hands: list[EvalHand], sets: list[ObjectTokenSets], conds: list[Condition], *,
+             n: int, sample: SampleConfig, ik: IKConfig, seed: int, assets: PhysicsAssets,
+             protocol: Protocol, workers: int, work_dir: Path, synthesis: SynthesisConfig,
+             on_condition: Callable[[Condition, float], None] | None = None
+             ) -> tuple[list[Row], dict[str, pa.Table], dict[str, float]]:
+    """Every condition: grasps → stability test → rows. Returns (rows, filtered grasps per
+    condition key, wall seconds per condition key)."""
+    rows: list[Row] = []
+    grasps: dict[str, pa.Table] = {}
+    seconds: dict[str, float] = {}
+    objects = [s.object_id for s in sets]
+    for cond in conds:
+        t0 = time.perf_counter()
+        chosen = [h for h in hands if cond.hands is None or h.name in cond.hands]
+        if not chosen:
+            continue
+        per_grasp = None
+        if cond.model == "":
+            table, per_grasp = synthesis_grasps(chosen, objects, n,
+                                                hands_store=assets.hands_store,
+                                                objects_store=assets.objects_store,
+                                                config=synthesis, seed=seed, workers=workers)
+        else:
+            table = model_grasps(models[cond.model], schedules[cond.model], chosen, sets, cond,
+                                 n, sample, ik, seed)
+        filtered = simulate_grasps(table, assets, protocol,
+                               out_path=work_dir / f"{cond.key}.parquet", workers=workers)
+        grasps[cond.key] = filtered
+        rows += rows_of(filtered, chosen, cond, per_grasp)
+        seconds[cond.key] = time.perf_counter() - t0
+        if on_condition is not None:
+            on_condition(cond, seconds[cond.key])
+    return rows, grasps, seconds

@@ -1,0 +1,1 @@
+"""The report: plots, headless grasp renders and one self-contained HTML page."""

@@ -1,0 +1,103 @@
+"""Headless renders of grasps: the hand's link meshes at a grasp's FK poses and the object mesh,
+drawn by pybullet's TinyRenderer in ``p.DIRECT`` (a software rasteriser: no display, no GPU).
+
+The hand is the union of its token links' own meshes (visuals, else collisions — the meshes the
+hands stage samples), placed by FK of the grasp (root pose, q); the object is the objects
+store's mesh. Colours are RGBA in [0, 1]. The camera looks at the centre of the scene from a
+fixed direction at a distance that fits the scene's bounding sphere.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.links import MeshCache, link_mesh
+from pipeline.hands.mesh_paths import MeshResolver
+from pipeline.hands.model import HandModel
+
+MAX_FACES = 40_000            # per mesh handed to pybullet (larger meshes are thinned)
+GREY = (0.62, 0.64, 0.68, 1.0)
+GREEN = (0.35, 0.72, 0.42, 1.0)        # annotation-free hands (the paper's Fig. 3)
+OBJECT = (0.85, 0.62, 0.38, 1.0)
+
+
+@dataclass(frozen=True)
+class HandMeshes:
+    """Each token link's mesh in its link frame (None for links without geometry)."""
+
+    meshes: list[trimesh.Trimesh | None]
+
+
+def hand_meshes(hand: HandModel) -> HandMeshes:
+    """The token links' meshes of a loaded hand (its URDF folder), link frame, metres."""
+    cache = MeshCache(MeshResolver(hand.source.hand_dir, hand.source.urdf_path))
+    links = {link.name: link for link in hand.robot.links}
+    return HandMeshes([link_mesh(links[n], cache) for n in hand.token_links])
+
+
+def posed_hand(meshes: HandMeshes, kin: HandKinematics, q: np.ndarray, root_pose: np.ndarray
+               ) -> trimesh.Trimesh:
+    """One mesh of the hand at a grasp: q (J,) canonical order, root_pose (4, 4) object frame."""
+    with torch.no_grad():
+        T = kin.link_poses(torch.as_tensor(q, dtype=kin.dtype)[None],
+                           torch.as_tensor(root_pose, dtype=kin.dtype)[None])[0].double().numpy()
+    parts = []
+    for m, Tl in zip(meshes.meshes, T):
+        if m is not None:
+            mm = m.copy()
+            mm.apply_transform(Tl)
+            parts.append(mm)
+    return trimesh.util.concatenate(parts)
+
+
+def _thin(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """At most MAX_FACES faces (every k-th face of a larger mesh: a render, not a model)."""
+    if len(mesh.faces) <= MAX_FACES:
+        return mesh
+    keep = np.arange(0, len(mesh.faces), int(np.ceil(len(mesh.faces) / MAX_FACES)))
+    return trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+
+
+def render_scene(parts: list[tuple[trimesh.Trimesh, tuple[float, float, float, float]]], *,
+                 size: int = 320, direction: tuple[float, float, float] = (1.0, -0.8, 0.7)
+                 ) -> np.ndarray:
+    """(size, size, 3) uint8 image of the meshes (each with its RGBA colour), object frame.
+
+    The camera is on ``direction`` from the scene's centre, at a distance that fits its
+    bounding sphere in a 40° field of view; z is up.
+    """
+    import pybullet as p
+
+    from pipeline.physics.stability import stdout_to_stderr
+
+    with stdout_to_stderr():
+        c = p.connect(p.DIRECT)
+    try:
+        pts = np.concatenate([m.vertices for m, _ in parts])
+        center = (pts.min(0) + pts.max(0)) / 2
+        radius = float(np.linalg.norm(pts - center, axis=1).max())
+        for mesh, rgba in parts:
+            m = _thin(mesh)
+            vs = p.createVisualShape(p.GEOM_MESH, vertices=m.vertices.tolist(),
+                                     indices=m.faces.ravel().astype(int).tolist(),
+                                     rgbaColor=list(rgba), physicsClientId=c)
+            p.createMultiBody(baseVisualShapeIndex=vs, physicsClientId=c)
+        d = np.asarray(direction, np.float64)
+        eye = center + d / np.linalg.norm(d) * radius / np.sin(np.radians(20.0)) * 1.05
+        view = p.computeViewMatrix(eye.tolist(), center.tolist(), [0, 0, 1], physicsClientId=c)
+        proj = p.computeProjectionMatrixFOV(40.0, 1.0, radius * 0.05, radius * 10,
+                                            physicsClientId=c)
+        w, h, rgb, _, _ = p.getCameraImage(size, size, view, proj,
+                                           renderer=p.ER_TINY_RENDERER,
+                                           lightDirection=[1.0, -0.5, 2.0], shadow=1,
+                                           physicsClientId=c)
+        return np.reshape(np.asarray(rgb, np.uint8), (h, w, 4))[..., :3].copy()
+    finally:
+        with contextlib.suppress(Exception):
+            p.disconnect(c)

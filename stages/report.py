@@ -1,0 +1,156 @@
+"""``somo-data report``: the ``report`` DVC stage — one self-contained HTML page of the evaluation.
+
+Reads the evaluation (``evaluate.dir``: ``pairs.parquet``, ``grasps/``, ``metrics.json``,
+``timings.json``), the training runs' losses and checkpoints, the hands and objects stores
+(meshes for the renders) and writes ``report.out`` (``artifacts/report/index.html``): the
+paper-style tables, the plots and, per hand, renders of a successful and a failed grasp on a few
+held-out objects (annotation-free hands tinted green).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+import trimesh
+import typer
+
+from pipeline.core.atomic import atomic_path
+from pipeline.core.errors import InputError
+from pipeline.core.params import param
+from pipeline.grasps.table import pose_matrices, q_matrix
+from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.model import load_hand
+from pipeline.hands.store import hand_source_folder, read_hand
+from pipeline.objects.store import read_object
+from pipeline.report.figures import guidance_curve, image_png, loss_curves, success_per_hand
+from pipeline.report.page import Render, ReportInputs, build_page
+from pipeline.report.renders import GREEN, GREY, OBJECT, hand_meshes, posed_hand, render_scene
+from pipeline.somo.checkpoint import read_model_info
+from stages.common import context, echo, reports_errors, user_path
+
+
+def _losses(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        return {}
+    lines = path.read_text().splitlines()
+    cols = lines[0].split("\t")
+    vals = np.array([[float(v) if v else np.nan for v in ln.split("\t")] for ln in lines[1:]])
+    return {c: vals[:, i] for i, c in enumerate(cols)} if len(vals) else {}
+
+
+def _renders(grasps: pa.Table, rows: list[dict], *, root: Path, params: dict, per_hand: int,
+             size: int) -> list[Render]:
+    hands_store = param(params, "hands.store", Path, root=root)
+    objects_store = param(params, "objects.store", Path, root=root)
+    hands_dir = param(params, "hands.dir", Path, root=root)
+    free = {r["hand"]: r["annotation_free"] for r in rows}
+    hand_col = np.asarray(grasps.column("hand").to_pylist())
+    obj_col = np.asarray(grasps.column("object").to_pylist())
+    ok = np.asarray(grasps.column("stable").to_pylist()) & \
+        np.asarray(grasps.column("ik_converged").to_pylist())
+    out = []
+    meshes: dict[str, trimesh.Trimesh] = {}
+    for h in dict.fromkeys(hand_col.tolist()):
+        sh = read_hand(hands_store, h)
+        hm = hand_meshes(load_hand(hand_source_folder(sh, hands_dir, root, hands_store), h))
+        kin = HandKinematics(sh.kinematic_spec(), dtype=torch.float64)
+        objs = sorted(set(obj_col[hand_col == h].tolist()),
+                      key=lambda o: -int((ok & (hand_col == h) & (obj_col == o)).any()))
+        for o in objs[:per_hand]:
+            if o not in meshes:
+                so = read_object(objects_store, o)
+                meshes[o] = trimesh.Trimesh(so.arrays["mesh_vertices"], so.arrays["mesh_faces"],
+                                            process=False)
+            color = GREEN if free.get(h) else GREY
+            imgs = []
+            for want in (True, False):
+                idx = np.flatnonzero((hand_col == h) & (obj_col == o) & (ok == want))
+                if not len(idx):
+                    imgs.append(None)
+                    continue
+                row = grasps.take(pa.array(idx[:1]))
+                hand_mesh = posed_hand(hm, kin, q_matrix(row)[0], pose_matrices(row)[0])
+                imgs.append(image_png(render_scene([(meshes[o], OBJECT), (hand_mesh, color)],
+                                                   size=size)))
+            out.append(Render(h, o, bool(free.get(h)), imgs[0], imgs[1]))
+    return out
+
+
+@reports_errors
+def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")] = None,
+           renders: Annotated[int | None, typer.Option(
+               help="held-out objects rendered per hand [params: report.renders_per_hand]")]
+           = None) -> None:
+    """The report stage (DVC): the evaluation as one HTML page (tables, plots, renders)."""
+    root, params = context()
+    ev = param(params, "evaluate.dir", Path, root=root)
+    dst = user_path(out, root) if out is not None else param(params, "report.out", Path,
+                                                             root=root)
+    per_hand = renders if renders is not None else param(params, "report.renders_per_hand", int,
+                                                         root=root)
+    if not (ev / "pairs.parquet").is_file():
+        raise InputError("no evaluation here", path=ev / "pairs.parquet",
+                         fix="run `somo-data evaluate` first")
+    rows_t = pq.read_table(ev / "pairs.parquet")
+    metrics = json.loads((ev / "metrics.json").read_text())
+    timings = json.loads((ev / "timings.json").read_text()) if (ev / "timings.json").is_file() \
+        else {}
+    rows = rows_t.to_pylist()
+    main = next(iter(metrics["conditions"]))
+    info = read_model_info(root / metrics["checkpoint"])
+    mains = [r for r in rows if r["key"] == main and r["object"] == "all"]
+    hands = [r["hand"] for r in mains]
+    free = [r["annotation_free"] for r in mains]
+    by = {(r["key"], r["hand"]): r for r in rows if r["object"] == "all"}
+    plots = {"success per hand": success_per_hand(
+        hands, [r["success_rate"] for r in mains], free,
+        [by.get(("synthesis", h), {}).get("success_rate", np.nan) for h in hands],
+        [next((r["success_rate"] for r in rows if r["condition"] == "no-prior"
+               and r["hand"] == h and r["object"] == "all"), np.nan) for h in hands])}
+    sweep = sorted({r["guidance"] for r in rows if r["object"] == "all"
+                    and r["condition"] in ("full", "guidance")})
+    if len(sweep) > 1:
+        curves = {h: [next((r["success_rate"] for r in rows if r["hand"] == h
+                            and r["object"] == "all" and r["guidance"] == s
+                            and r["condition"] in ("full", "guidance")), np.nan)
+                      for s in sweep] for h in hands}
+        plots["guidance sweep"] = guidance_curve(sweep, curves, dict(zip(hands, free)))
+    train_dir = param(params, "train.dir", Path, root=root)
+    curves = {}
+    for label, d in (("SOMO", train_dir), ("no prior", root / "artifacts" / "train_noprior")):
+        ls = _losses(d / "losses.tsv")
+        for col, name in (("loss_gt", "GT path"), ("loss_prior", "prior path")):
+            if col in ls:
+                curves[f"{label}: {name}"] = (ls["step"], ls[col])
+    if curves:
+        plots["training loss"] = loss_curves(curves)
+    grasps_path = ev / "grasps" / f"{main}.parquet"
+    rend = _renders(pq.read_table(grasps_path), mains, root=root, params=params,
+                    per_hand=per_hand, size=param(params, "report.render_size", int, root=root)) \
+        if per_hand > 0 and grasps_path.is_file() else []
+    tr = info.meta.get("train", {})
+    scale = {"hands": f"{len(hands)} ({sum(free)} annotation-free)",
+             "held-out objects": str(len(metrics["objects"])),
+             "grasps per hand × object × condition": str(metrics["n"]),
+             "training": f"{tr.get('steps', '?')} steps of batch {tr.get('batch_size', '?')} on "
+                         f"{sum(h['gt'] for h in info.hands.values())} GT grasps",
+             "model": f"{info.denoiser.layers} layers, d = {info.denoiser.width}",
+             "device": f"{timings.get('device', 'cpu')} "
+                       f"({timings.get('torch_threads', '?')} torch threads)",
+             "seed": str(metrics["seed"])}
+    loo_path = ev / "loo.json"
+    page = build_page(ReportInputs(
+        title="SOMO on held-out objects", rows=rows_t, main=main, scale=scale, plots=plots,
+        renders=rend, loo=json.loads(loo_path.read_text()) if loo_path.is_file() else None,
+        loo_note="Not run here: train one model per withheld hand — dvc exp run --queue -S "
+                 "'train.annotation_free=[HAND]' for each hand, dvc queue start, then "
+                 "somo-data evaluate loo (README: Leave-one-out)."))
+    with atomic_path(dst) as tmp:
+        tmp.write_text(page, encoding="utf-8")
+    echo(f"report: {len(rows)} table rows, {len(plots)} plots, {len(rend)} render pairs → {dst}")
