@@ -29,6 +29,7 @@ app.command("embed")(embed_stage.embed)
 app.command("train")(train_stage.train_model)
 app.command("sample")(sample_stage.sample)
 app.command("evaluate")(evaluate_stage.evaluate_model)
+app.command("loo")(evaluate_stage.gather_loo)
 app.command("report")(report_stage.report)
 
 

@@ -28,6 +28,7 @@ from pipeline.core.devices import default_workers
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
+from pipeline.evaluation.loo import leave_one_out
 from pipeline.evaluation.run import EvalHand, Row, conditions, evaluate, rows_table
 from pipeline.hands.ik import IKConfig
 from pipeline.hands.kinematics import HandKinematics
@@ -210,3 +211,35 @@ def evaluate_model(
             echo(f"  {r.hand:<24} {m.success_rate:7.1f} {m.diversity:6.3f} {m.pf:4d} {m.df:4d} "
                  f"{m.seconds_per_grasp:8.3f}{tag}")
     echo(f"  → {out} ({time.perf_counter() - t0:.0f} s)")
+
+
+@reports_errors
+def gather_loo(experiments: Annotated[Path, typer.Argument(
+                   help="the output of `dvc exp show --json` after the leave-one-out runs")],
+               out: Annotated[Path | None, typer.Option(
+                   help="[default: <evaluate.dir>/loo.json]")] = None) -> None:
+    """Leave-one-out: each hand's success annotation-free vs supervised, from DVC experiments."""
+    root, params = context()
+    src = user_path(experiments, root)
+    try:
+        tree = json.loads(src.read_text())
+    except FileNotFoundError:
+        raise InputError("file does not exist", path=src,
+                         fix="write it with `dvc exp show --json > FILE`") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"not JSON ({e.msg})", path=src, line=e.lineno,
+                         fix="write it with `dvc exp show --json > FILE`") from None
+    rows = leave_one_out(tree)
+    if not any(r["free"] is not None for r in rows):
+        raise InputError("no run with an annotation-free hand and an evaluation in it", path=src,
+                         fix="run the experiments first: dvc exp run --queue -S "
+                             "'train.annotation_free=[HAND]' …; dvc queue start")
+    dst = user_path(out, root) if out is not None else param(params, "evaluate.dir", Path,
+                                                             root=root) / "loo.json"
+    with atomic_path(dst) as tmp:
+        tmp.write_text(json.dumps(rows, indent=2, sort_keys=True) + "\n")
+    for r in rows:
+        f = "–" if r["free"] is None else f"{r['free']:.1f}"
+        s = "–" if r["supervised"] is None else f"{r['supervised']:.1f}"
+        echo(f"  {r['hand']:<24} annotation-free {f:>6} %   supervised {s:>6} %")
+    echo(f"loo: {len(rows)} hands → {dst}")

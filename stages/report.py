@@ -150,7 +150,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
         renders=rend, loo=json.loads(loo_path.read_text()) if loo_path.is_file() else None,
         loo_note="Not run here: train one model per withheld hand — dvc exp run --queue -S "
                  "'train.annotation_free=[HAND]' for each hand, dvc queue start, then "
-                 "somo-data evaluate loo (README: Leave-one-out)."))
+                 "dvc exp show --json > FILE; somo-data loo FILE (README: Leave-one-out)."))
     with atomic_path(dst) as tmp:
         tmp.write_text(page, encoding="utf-8")
     echo(f"report: {len(rows)} table rows, {len(plots)} plots, {len(rend)} render pairs → {dst}")
