@@ -32,13 +32,11 @@ from pipeline.evaluation.loo import leave_one_out
 from pipeline.evaluation.run import EvalHand, Row, conditions, evaluate, rows_table
 from pipeline.hands.ik import IKConfig
 from pipeline.hands.kinematics import HandKinematics
-from pipeline.hands.store import read_hand, require_hands
-from pipeline.objects.store import require_objects
 from pipeline.physics.pair_assets import PhysicsAssets
 from pipeline.physics.stability import Protocol
 from pipeline.somo.checkpoint import check_compatible, load_model
 from pipeline.somo.config import SampleConfig
-from pipeline.somo.dataset import encoder_digest_of, read_hand_tokens, read_object_token_sets
+from pipeline.somo.inputs import load_sampling_inputs
 from pipeline.somo.schedule import DDPMSchedule
 from pipeline.synthesis.optimize import SynthesisConfig
 from stages.common import context, echo, reports_errors, user_path, warn
@@ -114,36 +112,23 @@ def evaluate_model(
     workers = param(params, "evaluate.workers", int, root=root) or default_workers()
     torch.manual_seed(seed_)
 
-    model, info = load_model(ckpt)
-    hand_names = hand or require_hands(None, hands_store)
-    require_hands(hand_names, hands_store)
-    object_ids = object_id or list(info.meta["eval_objects"])
-    if not object_ids:
-        raise ParamsError("the checkpoint has no evaluation objects", path=ckpt,
-                          fix="pass --object ID (or set train.eval_objects and retrain)")
-    require_objects(object_ids, objects_store)
+    inp = load_sampling_inputs(ckpt, hands_store=hands_store, objects_store=objects_store,
+                               embed_dir=embed_dir, hands=hand, objects=object_id,
+                               partial_view=max(view, -1))
+    model, info, hand_names, object_ids = inp.model, inp.info, inp.hands, inp.objects
+    stored, tokens, sets = inp.stored, inp.tokens, inp.sets
     trained_on = sorted(set(object_ids) & set(info.meta.get("train_objects", [])))
     if trained_on and not allow_train_objects:
         raise InputError(f"object(s) {trained_on[:5]} are training objects of the checkpoint: "
                          "their figures would not be an evaluation", path=ckpt,
                          fix="choose held-out objects (train.eval_objects), or pass "
                              "--allow-train-objects")
-    stored = {h: read_hand(hands_store, h) for h in hand_names}
-    tokens = [read_hand_tokens(embed_dir, h, list(stored[h].attrs["link_names"]))
-              for h in hand_names]
-    sets = [read_object_token_sets(embed_dir, o) for o in object_ids]
-    check_compatible(info, ckpt, link_latent=tokens[0].latent.shape[1],
-                     encoder_digest=encoder_digest_of(tokens, sets))
-    if view >= 0 and any(view >= len(s.partial_scale) for s in sets):
-        raise ParamsError(f"evaluate.partial_view {view}: the objects have fewer partial views",
-                          path=root / "params.yaml", fix="set it below embed.partial_views")
-    for h in hand_names:
-        if h not in info.hands:
-            warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path — "
-                 "fine-tune with train.init_from and the hand in the prior path")
+    for h in inp.unseen:
+        warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path — "
+             "fine-tune with train.init_from and the hand in the prior path")
     hands = [EvalHand(h, stored[h], t, HandKinematics(stored[h].kinematic_spec(),
                                                       dtype=torch.float64),
-                      bool(info.hands.get(h, {}).get("annotation_free")))
+                      inp.annotation_free(h))
              for h, t in zip(hand_names, tokens)]
     free = [h.name for h in hands if h.annotation_free]
     models = {"main": model}

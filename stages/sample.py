@@ -26,17 +26,9 @@ from pipeline.grasps.store import write_grasps
 from pipeline.grasps.table import hand_meta
 from pipeline.hands.ik import IKConfig
 from pipeline.hands.kinematics import HandKinematics
-from pipeline.hands.store import read_hand, require_hands
-from pipeline.objects.store import require_objects
-from pipeline.somo.checkpoint import check_compatible, load_model
 from pipeline.somo.config import SampleConfig
-from pipeline.somo.dataset import (
-    condition_tokens,
-    encoder_digest_of,
-    read_hand_tokens,
-    read_object_token_sets,
-)
-from pipeline.somo.sampler import ObjectCondition, sample_grasps, samples_table
+from pipeline.somo.inputs import load_sampling_inputs
+from pipeline.somo.sampler import object_conditions, sample_grasps, samples_table
 from pipeline.somo.schedule import DDPMSchedule
 from stages.common import context, echo, reports_errors, user_path, warn
 
@@ -84,42 +76,18 @@ def sample(hand: Annotated[list[str] | None, typer.Option(
     seed_ = option_or_param(seed, params, "seed", int, root=root)
     dev = pick_device(device or param(params, "sample.device", str, root=root))
 
-    model, info = load_model(ckpt, dev)
+    inp = load_sampling_inputs(ckpt, hands_store=hands_store, objects_store=objects_store,
+                               embed_dir=embed_dir, hands=hand, objects=object_id,
+                               partial_view=view, device=dev)
+    info, hand_names, object_ids, stored = inp.info, inp.hands, inp.objects, inp.stored
     if cfg.steps > info.diffusion.train_steps:
         raise ParamsError(f"--steps {cfg.steps} exceeds the model's {info.diffusion.train_steps} "
                           "diffusion steps", fix=f"pass --steps <= {info.diffusion.train_steps}")
-    hand_names = hand or require_hands(None, hands_store)
-    require_hands(hand_names, hands_store)
-    object_ids = object_id or list(info.meta["eval_objects"])
-    if not object_ids:
-        raise ParamsError("the checkpoint has no evaluation objects", path=ckpt,
-                          fix="pass --object ID (or set train.eval_objects and retrain)")
-    require_objects(object_ids, objects_store)
-    stored = {h: read_hand(hands_store, h) for h in hand_names}
-    tokens = [read_hand_tokens(embed_dir, h, list(stored[h].attrs["link_names"]))
-              for h in hand_names]
-    sets = [read_object_token_sets(embed_dir, o) for o in object_ids]
-    check_compatible(info, ckpt, link_latent=tokens[0].latent.shape[1],
-                     encoder_digest=encoder_digest_of(tokens, sets))
-    for h in hand_names:
-        if h not in info.hands:
-            warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path: its "
-                 "grasps come from other hands' knowledge only — fine-tune with "
-                 "train.init_from and the hand in the prior path")
-    conditions = []
-    for s in sets:
-        if view < 0:
-            conditions.append(ObjectCondition(s.object_id, condition_tokens(s.tokens[0],
-                                                                            s.scale[0]),
-                                              s.center[0], float(s.scale[0])))
-        elif view < len(s.partial_scale):
-            conditions.append(ObjectCondition(
-                s.object_id, condition_tokens(s.partial_tokens[view], s.partial_scale[view]),
-                s.partial_center[view], float(s.partial_scale[view])))
-        else:
-            raise ParamsError(f"--partial-view {view}: object {s.object_id!r} has "
-                              f"{len(s.partial_scale)} partial views",
-                              fix="pass a view index below embed.partial_views, or -1")
+    for h in inp.unseen:
+        warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path: its "
+             "grasps come from other hands' knowledge only — fine-tune with "
+             "train.init_from and the hand in the prior path")
+    conditions = object_conditions(inp.sets, view)
     kins = [HandKinematics(stored[h].kinematic_spec(), device=dev, dtype=torch.float64)
             for h in hand_names]
     pairs = [(i, j) for i in range(len(hand_names)) for j in range(len(object_ids))]
@@ -127,14 +95,14 @@ def sample(hand: Annotated[list[str] | None, typer.Option(
     echo(f"sample: {len(hand_names)} hands × {len(object_ids)} objects × {n_} grasps, "
          f"{cfg.steps} DDIM steps, guidance {cfg.guidance}, "
          f"{'full clouds' if view < 0 else f'partial view {view}'}, {dev}")
-    results = sample_grasps(model, DDPMSchedule(info.diffusion), tokens, kins, conditions,
+    results = sample_grasps(inp.model, DDPMSchedule(info.diffusion), inp.tokens, kins, conditions,
                             pairs, n_, cfg, ik_cfg, gen)
     table = samples_table(results, cfg, view, source=f"somo:{relative_to_root(ckpt, root)}")
     info_meta = {"sample": {"checkpoint": relative_to_root(ckpt, root), "n": n_,
                             "config": cfg.to_dict(), "partial_view": view, "seed": seed_,
                             "device": dev.type, "hands": hand_names, "objects": object_ids,
                             "annotation_free": [h for h in hand_names
-                                                if info.hands.get(h, {}).get("annotation_free")]}}
+                                                if inp.annotation_free(h)]}}
     write_grasps(table, dst, {h: hand_meta(stored[h]) for h in hand_names}, extra=info_meta)
     echo(f"  wrote {table.num_rows} grasps → {dst}")
     for h in hand_names:

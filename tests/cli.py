@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -12,6 +13,16 @@ from stages.cli import app
 def run(*args):
     """``somo-data ARGS…`` in this process (arguments may be paths or numbers)."""
     return CliRunner().invoke(app, [str(a) for a in args])
+
+
+def in_project(root: Path, *args):
+    """``somo-data ARGS…`` with the working directory in the project ``root``."""
+    old = Path.cwd()
+    os.chdir(root)
+    try:
+        return run(*args)
+    finally:
+        os.chdir(old)
 
 
 def assert_ok(result) -> str:

@@ -5,14 +5,13 @@ tests that use it check mechanics, not the encoder's training)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import torch
 import yaml
-from cli import assert_ok, run
+from cli import assert_ok, in_project
 from stage_project import REPO, build_project
 
 from pipeline.grasps.store import write_grasps
@@ -43,16 +42,6 @@ def somo_params(**train) -> dict:
     p["evaluate"].update(n=2, guidance=[1.25, 2.0], workers=1)
     p["augment"]["synthesis"] = {"n_steps": 40, "batch_size": 16}
     return p
-
-
-def in_project(root: Path, *args):
-    """``somo-data ARGS…`` with the working directory in ``root``."""
-    old = Path.cwd()
-    os.chdir(root)
-    try:
-        return run(*args)
-    finally:
-        os.chdir(old)
 
 
 def _jaw_grasps(root: Path) -> Path:

@@ -7,7 +7,6 @@ on training. The trained encoder's quality is tested in tests/test_encoder_pretr
 
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from cli import assert_ok, run
+from cli import assert_ok, in_project
 from stage_project import REPO, build_project
 
 from pipeline.shape.checkpoint import load_encoder, save_checkpoint
@@ -48,17 +47,8 @@ def project(tmp_path_factory) -> Path:
     return root
 
 
-def _in(root: Path, *args: str):
-    old = Path.cwd()
-    os.chdir(root)
-    try:
-        return run(*args)
-    finally:
-        os.chdir(old)
-
-
 def test_embed_writes_schema_checked_tokens_and_skips_when_nothing_changed(project):
-    r = _in(project, "embed")
+    r = in_project(project, "embed")
     assert_ok(r)
     assert "4 computed, 0 up to date" in r.output
     h = read_hand_embedding(project / "artifacts/embed/hands/gen_three_finger.zarr")
@@ -74,17 +64,17 @@ def test_embed_writes_schema_checked_tokens_and_skips_when_nothing_changed(proje
     # a partial view is a different cloud: different tokens and its own frame
     assert not np.allclose(o.arrays["partial_tokens"][0], o.arrays["tokens"])
     assert np.linalg.norm(o.arrays["partial_center"][0] - o.arrays["center"]) > 1e-3
-    r = _in(project, "embed")
+    r = in_project(project, "embed")
     assert_ok(r)
     assert "0 computed, 4 up to date" in r.output
 
 
 def test_a_new_hand_embeds_only_that_hand_and_a_new_encoder_everything(project):
-    assert_ok(_in(project, "embed"))
+    assert_ok(in_project(project, "embed"))
     before = read_hand_embedding(project / "artifacts/embed/hands/gen_three_finger.zarr")
     shutil.copytree(REPO / "data/hands/gen_four_finger", project / "data/hands/gen_four_finger")
-    assert_ok(_in(project, "hands", "build", "--n-points", "128"))
-    r = _in(project, "embed")
+    assert_ok(in_project(project, "hands", "build", "--n-points", "128"))
+    r = in_project(project, "embed")
     assert_ok(r)
     assert "embed hand gen_four_finger" in r.output
     assert "1 computed, 4 up to date" in r.output
@@ -92,27 +82,27 @@ def test_a_new_hand_embeds_only_that_hand_and_a_new_encoder_everything(project):
     assert np.array_equal(before.arrays["link_latent"], after.arrays["link_latent"])
     # another encoder: every store is recomputed and the tokens change
     _write_encoder(project / "artifacts/encoder/encoder.safetensors", 1)
-    r = _in(project, "embed")
+    r = in_project(project, "embed")
     assert_ok(r)
     assert "5 computed, 0 up to date" in r.output
     new = read_hand_embedding(project / "artifacts/embed/hands/gen_three_finger.zarr")
     assert not np.allclose(new.arrays["link_latent"], before.arrays["link_latent"])
     # a hand removed from the store: its embedding is removed by a full run
     shutil.rmtree(project / "data/hands/gen_four_finger")
-    assert_ok(_in(project, "hands", "build", "--n-points", "128"))
-    assert_ok(_in(project, "embed"))
+    assert_ok(in_project(project, "hands", "build", "--n-points", "128"))
+    assert_ok(in_project(project, "embed"))
     assert not (project / "artifacts/embed/hands/gen_four_finger.zarr").exists()
 
 
 def test_bad_input_exits_2_with_one_line(project, tmp_path):
-    r = _in(project, "embed", "--checkpoint", str(tmp_path / "missing.safetensors"))
+    r = in_project(project, "embed", "--checkpoint", str(tmp_path / "missing.safetensors"))
     assert r.exit_code == 2 and r.output.count("\n") == 1 and r.output.startswith("error:")
     assert "missing.safetensors" in r.output
     junk = tmp_path / "junk.safetensors"
     junk.write_bytes(b"not a checkpoint")
-    r = _in(project, "embed", "--checkpoint", str(junk))
+    r = in_project(project, "embed", "--checkpoint", str(junk))
     assert r.exit_code == 2 and r.output.startswith("error:") and "junk.safetensors" in r.output
-    r = _in(project, "embed", "--hand", "xhand")
+    r = in_project(project, "embed", "--hand", "xhand")
     assert r.exit_code == 2 and "xhand" in r.output
 
 

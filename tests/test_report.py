@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from cli import assert_ok, assert_one_error
-from somo_project import JAW, SPHERE, THREE, build_somo_project, in_project, set_params
+from cli import assert_ok, assert_one_error, in_project
+from somo_project import JAW, SPHERE, THREE, build_somo_project, set_params
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

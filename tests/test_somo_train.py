@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from cli import assert_ok, assert_one_error
+from cli import assert_ok, assert_one_error, in_project
 from safetensors.torch import load_file
 from somo_project import (
     BOX,
@@ -30,7 +30,6 @@ from somo_project import (
     SPHERE,
     THREE,
     build_somo_project,
-    in_project,
     set_params,
     somo_params,
 )

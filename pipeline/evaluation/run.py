@@ -29,9 +29,9 @@ from pipeline.physics.filter import filter_table, finish
 from pipeline.physics.pair_assets import PhysicsAssets
 from pipeline.physics.stability import Protocol
 from pipeline.somo.config import SampleConfig
-from pipeline.somo.dataset import HandTokens, ObjectTokenSets, condition_tokens
+from pipeline.somo.dataset import HandTokens, ObjectTokenSets
 from pipeline.somo.denoiser import SomoDenoiser
-from pipeline.somo.sampler import ObjectCondition, sample_grasps, samples_table
+from pipeline.somo.sampler import object_conditions, sample_grasps, samples_table
 from pipeline.somo.schedule import DDPMSchedule
 from pipeline.synthesis.optimize import SynthesisConfig
 from pipeline.synthesis.pairs import PairTask, pair_seed, run_pairs
@@ -88,21 +88,6 @@ class EvalHand:
     tokens: HandTokens
     kin: HandKinematics
     annotation_free: bool
-
-
-def object_conditions(sets: list[ObjectTokenSets], view: int) -> list[ObjectCondition]:
-    """Each object's full cloud (view −1) or partial view ``view`` as a sampling condition."""
-    out = []
-    for s in sets:
-        if view < 0:
-            out.append(ObjectCondition(s.object_id, condition_tokens(s.tokens[0], s.scale[0]),
-                                       s.center[0], float(s.scale[0])))
-        else:
-            out.append(ObjectCondition(s.object_id,
-                                       condition_tokens(s.partial_tokens[view],
-                                                        s.partial_scale[view]),
-                                       s.partial_center[view], float(s.partial_scale[view])))
-    return out
 
 
 def model_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[EvalHand],

@@ -23,7 +23,12 @@ from pipeline.grasps.table import grasp_table
 from pipeline.hands.ik import IKConfig, solve_ik
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.somo.config import SampleConfig
-from pipeline.somo.dataset import HandTokens, denormalise_poses
+from pipeline.somo.dataset import (
+    HandTokens,
+    ObjectTokenSets,
+    condition_tokens,
+    denormalise_poses,
+)
 from pipeline.somo.denoiser import SomoDenoiser
 from pipeline.somo.guidance import sample_ddim
 from pipeline.somo.schedule import DDPMSchedule
@@ -38,6 +43,21 @@ class ObjectCondition:
     tokens: np.ndarray
     center: np.ndarray
     scale: float
+
+
+def object_conditions(sets: list[ObjectTokenSets], view: int) -> list[ObjectCondition]:
+    """Each object's full cloud (view −1) or partial view ``view`` as a sampling condition."""
+    out = []
+    for s in sets:
+        if view < 0:
+            out.append(ObjectCondition(s.object_id, condition_tokens(s.tokens[0], s.scale[0]),
+                                       s.center[0], float(s.scale[0])))
+        else:
+            out.append(ObjectCondition(s.object_id,
+                                       condition_tokens(s.partial_tokens[view],
+                                                        s.partial_scale[view]),
+                                       s.partial_center[view], float(s.partial_scale[view])))
+    return out
 
 
 @dataclass
