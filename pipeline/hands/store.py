@@ -20,6 +20,7 @@ from pipeline.store.zarr_groups import (
     StoredGroup,
     open_store,
     read_group,
+    require_members,
     write_manifest,
     write_store,
 )
@@ -118,13 +119,8 @@ def read_hand(store: Path, name: str) -> StoredHand:
 def require_hands(names: list[str] | tuple[str, ...] | None, store: Path) -> list[str]:
     """The store's hand names, after checking that every one of ``names`` is among them
     (SchemaError naming the first that is not, and how to add it)."""
-    have = open_hands_store(store)
-    for h in names or []:
-        if h not in have:
-            raise SchemaError(f"hand {h!r} is not in the hands store (it has {have})",
-                              path=store, fix="add its folder to data/hands/ and run "
-                                              "`somo-data hands build`")
-    return have
+    return require_members(names, open_hands_store(store), kind="hand", store=store,
+                           fix="add its folder to data/hands/ and run `somo-data hands build`")
 
 
 def hand_source_folder(sh: StoredHand, hands_dir: Path, project_root: Path, store: Path

@@ -9,13 +9,13 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from pipeline.core.errors import SchemaError
 from pipeline.objects.record import ObjectRecord
 from pipeline.objects.sdf import SDFGrid
 from pipeline.store.zarr_groups import (
     StoredGroup,
     open_store,
     read_group,
+    require_members,
     write_manifest,
     write_store,
 )
@@ -95,10 +95,5 @@ def read_object(store: Path, object_id: str) -> StoredObject:
 def require_objects(ids: list[str] | tuple[str, ...] | None, store: Path) -> list[str]:
     """The store's object ids, after checking that every one of ``ids`` is among them
     (SchemaError naming the first that is not, and how to add it)."""
-    have = open_objects_store(store)
-    for o in ids or []:
-        if o not in have:
-            raise SchemaError(f"object {o!r} is not in the objects store", path=store,
-                              fix="add its folder to data/objects/ and run "
-                                  "`somo-data objects build`")
-    return have
+    return require_members(ids, open_objects_store(store), kind="object", store=store,
+                           fix="add its folder to data/objects/ and run `somo-data objects build`")

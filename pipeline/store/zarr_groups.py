@@ -165,3 +165,15 @@ def read_single_group(path: Path, spec: GroupSpec, *, what: str, fix: str) -> St
     attrs = dict(g.attrs)
     dims = validate_group(arrays, attrs, spec, path=path)
     return StoredGroup(Path(path).stem, {k: a[...] for k, a in arrays.items()}, attrs, dims)
+
+
+def require_members(wanted: list[str] | tuple[str, ...] | None, have: list[str], *, kind: str,
+                    store: Path, fix: str) -> list[str]:
+    """``have`` (a store's group names), after checking that every one of ``wanted`` is among
+    them: SchemaError naming the first that is not (``kind``: what a group is, e.g. "hand")."""
+    for name in wanted or []:
+        if name not in have:
+            shown = f" (it has {have})" if len(have) <= 12 else ""
+            raise SchemaError(f"{kind} {name!r} is not in the {kind}s store{shown}", path=store,
+                              fix=fix)
+    return have
