@@ -166,7 +166,7 @@ def evaluate_model(
             pq.write_table(g, tmp)
     main = conds[0].key
     metrics = {"checkpoint": relative_to_root(ckpt, root), "objects": object_ids, "n": n_,
-               "seed": seed_, "annotation_free": free,
+               "seed": seed_, "annotation_free": free, "main_key": main,
                "main": _summary(rows, main),
                "conditions": {c.key: _summary(rows, c.key) for c in conds}}
     _write_json(out / "metrics.json", metrics)

@@ -28,9 +28,21 @@ from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
 from pipeline.hands.store import hand_source_folder, read_hand
 from pipeline.objects.store import read_object
-from pipeline.report.figures import guidance_curve, image_png, loss_curves, success_per_hand
+from pipeline.report.figures import (
+    guidance_curve,
+    image_png,
+    loss_curves,
+    success_per_hand,
+)
 from pipeline.report.page import Render, ReportInputs, build_page
-from pipeline.report.renders import GREEN, GREY, OBJECT, hand_meshes, posed_hand, render_scene
+from pipeline.report.renders import (
+    GREEN,
+    GREY,
+    OBJECT,
+    hand_meshes,
+    posed_hand,
+    render_scene,
+)
 from pipeline.somo.checkpoint import read_model_info
 from stages.common import context, echo, reports_errors, user_path
 
@@ -102,7 +114,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
     timings = json.loads((ev / "timings.json").read_text()) if (ev / "timings.json").is_file() \
         else {}
     rows = rows_t.to_pylist()
-    main = next(iter(metrics["conditions"]))
+    main = metrics["main_key"]
     info = read_model_info(root / metrics["checkpoint"])
     mains = [r for r in rows if r["key"] == main and r["object"] == "all"]
     hands = [r["hand"] for r in mains]

@@ -46,6 +46,9 @@ def test_evaluate_writes_the_paper_tables_deterministically(evaluated):
         assert r["annotation_free"] == (r["hand"] == THREE)
     metrics = json.loads((ev / "metrics.json").read_text())
     assert set(metrics["main"]) == {JAW, THREE} and metrics["main"][THREE]["annotation_free"]
+    assert metrics["main_key"] == "full-s1.25"
+    main = {r["hand"]: r for r in rows if r["key"] == "full-s1.25" and r["object"] == "all"}
+    assert metrics["main"][JAW]["success_rate"] == main[JAW]["success_rate"]
     # same checkpoint + seed → same metrics file
     first = (ev / "metrics.json").read_bytes()
     assert_ok(in_project(evaluated, "evaluate", "--out-dir", "artifacts/evaluate_again"))
@@ -80,6 +83,12 @@ def test_report_opens_in_a_real_browser(evaluated, tmp_path):
     for t in tables:
         cells = re.findall(r"<td>(.*?)</td>", t, flags=re.S)
         assert any(re.fullmatch(r"-?\d+(\.\d+)?", c.strip()) for c in cells), t[:300]
+    # the page's main table is the main condition's (not another condition of the sweep)
+    rows = pq.read_table(evaluated / "artifacts" / "evaluate" / "pairs.parquet").to_pylist()
+    jaw = next(r for r in rows if r["key"] == "full-s1.25" and r["hand"] == JAW
+               and r["object"] == "all")
+    first = re.search(r"<tbody><tr><td>" + JAW + r"</td><td>([^<]*)</td>", tables[0])
+    assert first and float(first.group(1)) == pytest.approx(jaw["success_rate"], abs=0.05)
     shot = tmp_path / "report.png"
     r = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile-shot'}",
                         "--window-size=1280,2000", f"--screenshot={shot}", page.as_uri()],
