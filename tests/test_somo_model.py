@@ -174,6 +174,35 @@ def test_unconditional_output_ignores_object_tokens(model):
         model(pose, latent, mask, t, None, cond)
 
 
+def test_sampling_shortcuts_equal_the_general_path(model):
+    """The batch-wide timestep modulation (every example at one step), the cross-attention on
+    the batch's last rows (the guided 2B layout) and a reused link context give the general
+    path's prediction: a row's output does not depend on which of them its batch took."""
+    pose, latent, mask, _, obj = inputs([7, 4, 7], seed=5)
+    t = torch.full((3,), 417)
+    cond = torch.tensor([False, True, True])                   # conditioned rows last
+    fast = model(pose, latent, mask, t, obj, cond)
+    assert model.object_context(obj, cond).tail == 1
+    # the same rows in a batch whose steps differ (per-row modulation) and whose conditioned
+    # rows are not last (gathered rows): row order [1, 0, 2] puts a conditioned row first
+    order = torch.tensor([1, 0, 2])
+    t_mixed = torch.tensor([417, 417, 417, 3])
+    extra = inputs([7], seed=6)
+    general = model(torch.cat([pose[order], extra[0]]), torch.cat([latent[order], extra[1]]),
+                    torch.cat([mask[order], extra[2]]), t_mixed, torch.cat([obj[order], extra[4]]),
+                    torch.cat([cond[order], torch.tensor([False])]))
+    assert model.object_context(obj[order], cond[order]).tail is None
+    torch.testing.assert_close(general[:3][torch.argsort(order)], fast, atol=1e-5, rtol=1e-5)
+    assert fast.abs().mean() > 0.05
+    links = model.link_context(latent, mask)
+    torch.testing.assert_close(model(pose, None, mask, t, obj, cond, links=links), fast,
+                               atol=1e-6, rtol=1e-6)
+    with pytest.raises(InputError):
+        model(pose, None, mask, t, obj, cond)                  # neither latent nor context
+    with pytest.raises(InputError):
+        model(pose[:2], None, mask[:2], t[:2], obj[:2], cond[:2], links=links)
+
+
 def test_bad_denoiser_inputs_raise(model):
     pose, latent, mask, t, obj = inputs([4, 2])
     with pytest.raises(InputError):
@@ -326,3 +355,12 @@ def test_sample_ddim_shapes_padding_and_determinism(model):
     for kw in ({"steps": 0}, {"scale": math.nan}, {"eta": 2.0}):
         with pytest.raises(InputError):
             sample_ddim(model, DDPMSchedule(), latent, mask, obj, **kw)
+
+
+def test_sampler_batches_never_mix_link_counts():
+    from pipeline.somo.sampler import batches
+    lengths = [21, 21, 5, 17, 21, 5, 13]
+    assert batches(lengths, 2) == [[0, 1], [4], [3], [6], [2, 5]]
+    assert batches(lengths, 256) == [[0, 1, 4], [3], [6], [2, 5]]
+    assert sorted(i for b in batches(lengths, 3) for i in b) == list(range(len(lengths)))
+    assert batches([], 4) == []

@@ -20,7 +20,14 @@ Classifier-free guidance (§3.3): an example with ``cond = False`` is unconditio
 tokens are not used (V_O ← 0) and its cross-attention sub-block is skipped (computed only for the
 conditioned rows), so its output does not depend on its object tokens at all. The object side of
 the cross-attention (projection, keys, values) does not depend on the diffusion step: a sampler
-computes it once (:meth:`SomoDenoiser.object_context`) and passes it to every step.
+computes it once (:meth:`SomoDenoiser.object_context`) and passes it to every step. So does the
+robot side: φ_link(e_l) and its share of the robot-token projection do not depend on the step
+either (:meth:`SomoDenoiser.link_context`). When every example of a batch is at the same
+diffusion step (sampling), the timestep embedding and every AdaLN modulation are computed once,
+for one row, and broadcast (the AdaLN shift / scale then fold into the layer norm's affine
+parameters); when the conditioned examples are the batch's last rows (the guided 2B batch), the
+cross-attention works on that slice, not on gathered / scattered rows. These are the same
+operations in another order: outputs agree with the general path to float rounding.
 
 Initialisation (DiT): linear layers Xavier-uniform with zero bias, timestep MLP N(0, 0.02²); every
 AdaLN modulation layer and the last layer of both heads are zero, so at initialisation every gate
@@ -51,8 +58,27 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """AdaLN: x (B, N, d) normalised features, shift / scale (B, d) → x·(1 + scale) + shift."""
+    """AdaLN: x (B, N, d) normalised features, shift / scale (B, d) or (1, d) → x·(1 + scale) +
+    shift."""
     return x * (1 + scale[:, None]) + shift[:, None]
+
+
+LN_EPS = 1e-6
+
+
+def adaln(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """LayerNorm without affine parameters (ε = 1e-6), then AdaLN: x (B, N, d); shift / scale
+    (B, d), or (1, d) — one modulation for the whole batch, folded into the layer norm's own
+    affine step (one pass over x instead of three) → (B, N, d)."""
+    d = x.shape[-1]
+    if shift.shape[0] == 1:
+        return F.layer_norm(x, (d,), 1 + scale[0], shift[0], LN_EPS)
+    return modulate(F.layer_norm(x, (d,), None, None, LN_EPS), shift, scale)
+
+
+def gated(x: torch.Tensor, gate: torch.Tensor, branch: torch.Tensor) -> torch.Tensor:
+    """The gated residual x + gate ⊙ branch: x, branch (B, N, d); gate (B, d) or (1, d)."""
+    return torch.addcmul(x, gate[:, None], branch)
 
 
 class Mlp(nn.Module):
@@ -132,11 +158,25 @@ class CrossAttention(nn.Module):
 class ObjectContext:
     """The object side of the cross-attention, computed once per batch of object tokens and
     reused at every denoising step (it does not depend on the step): ``rows`` (Bc,) long, the
-    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, H, P, d / H)."""
+    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, H, P, d / H);
+    ``tail``: the index of the first conditioned row when they are the batch's last Bc rows
+    (``rows`` = tail … B − 1, as in the guided 2B batch), else None."""
 
     rows: torch.Tensor
     keys: list[torch.Tensor]
     values: list[torch.Tensor]
+    tail: int | None = None
+
+
+@dataclass
+class LinkContext:
+    """The robot side that does not depend on the diffusion step, computed once per batch of
+    link latents: ``features`` (B, L, d) = the link-embedding share of the robot-token
+    projection, W_φ · φ_link(e_l) + b (zero latent at padded links); ``link_mask`` (B, L) bool
+    the mask it was computed with."""
+
+    features: torch.Tensor
+    link_mask: torch.Tensor
 
 
 class SomoBlock(nn.Module):
@@ -146,31 +186,39 @@ class SomoBlock(nn.Module):
     def __init__(self, cfg: DenoiserConfig) -> None:
         super().__init__()
         d = cfg.width
-        self.norm1 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.self_attn = SelfAttention(d, cfg.heads)
-        self.norm2 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.cross_attn = CrossAttention(d, cfg.heads)
-        self.norm3 = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_hidden), nn.GELU(approximate="tanh"),
                                  nn.Linear(cfg.ffn_hidden, d))
         # SiLU(c_m) → shift, scale, gate for each of the three sub-blocks (zero-initialised)
         self.modulation = nn.Linear(d, 9 * d)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, link_mask: torch.Tensor,
-                rows: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, d) link features; c: (B, d) timestep embedding c_m; link_mask: (B, L) bool
-        True = valid link; rows: (Bc,) long, the conditioned examples; k, v: (Bc, H, P, d / H)
-        their object keys / values. The cross-attention branch runs for those rows only: for the
-        others (unconditional) it is skipped, i.e. contributes exactly 0 → (B, L, d)."""
+                rows: torch.Tensor, k: torch.Tensor | None, v: torch.Tensor | None,
+                tail: int | None = None) -> torch.Tensor:
+        """x: (B, L, d) link features; c: (B, d) timestep embedding c_m, or (1, d) when every
+        example is at the same step; link_mask: (B, L) bool True = valid link; rows: (Bc,)
+        long, the conditioned examples; k, v: (Bc, H, P, d / H) their object keys / values;
+        tail: ``rows[0]`` when the rows are the batch's last Bc (:class:`ObjectContext`). The cross-attention branch runs for those rows only: for the others
+        (unconditional) it is skipped, i.e. contributes exactly 0 → (B, L, d)."""
         (shift1, scale1, gate1, shift2, scale2, gate2,
          shift3, scale3, gate3) = self.modulation(F.silu(c)).chunk(9, dim=-1)
-        x = x + gate1[:, None] * self.self_attn(modulate(self.norm1(x), shift1, scale1),
-                                                link_mask)
+        x = gated(x, gate1, self.self_attn(adaln(x, shift1, scale1), link_mask))
         if rows.numel():
-            xc = modulate(self.norm2(x[rows]), shift2[rows], scale2[rows])
-            cross = gate2[rows, None] * self.cross_attn(xc, k, v)
-            x = x.index_add(0, rows, cross)
-        return x + gate3[:, None] * self.ffn(modulate(self.norm3(x), shift3, scale3))
+            one = c.shape[0] == 1
+            if tail is not None:
+                s = tail
+                xs = x[s:]
+                sh, sc, g = (shift2, scale2, gate2) if one else (shift2[s:], scale2[s:],
+                                                                  gate2[s:])
+                cross = gated(xs, g, self.cross_attn(adaln(xs, sh, sc), k, v))
+                x = torch.cat([x[:s], cross]) if s else cross
+            else:
+                sh, sc, g = (shift2, scale2, gate2) if one else (shift2[rows], scale2[rows],
+                                                                  gate2[rows])
+                cross = g[:, None] * self.cross_attn(adaln(x[rows], sh, sc), k, v)
+                x = x.index_add(0, rows, cross)
+        return gated(x, gate3, self.ffn(adaln(x, shift3, scale3)))
 
 
 class SomoDenoiser(nn.Module):
@@ -185,7 +233,6 @@ class SomoDenoiser(nn.Module):
         self.object_in = nn.Linear(cfg.object_latent, d)
         self.time_mlp = Mlp(cfg.time_embed, d, d)
         self.blocks = nn.ModuleList([SomoBlock(cfg) for _ in range(cfg.layers)])
-        self.norm_out = nn.LayerNorm(d, elementwise_affine=False, eps=1e-6)
         self.modulation_out = nn.Linear(d, 2 * d)
         self.head_translation = Mlp(d, d, 3)
         self.head_rotation = Mlp(d, d, 3)
@@ -231,19 +278,41 @@ class SomoDenoiser(nn.Module):
                              f"B = {B}, got {tuple(object_tokens.shape)}",
                              fix=f"append s_O to the {self.cfg.object_latent - 1} encoder "
                                  "channels")
-        context = self.object_in(object_tokens[rows])                              # (Bc, P, d)
-        kv = [block.cross_attn.keys_values(context) for block in self.blocks]
-        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv])
+        tail = B - len(rows) if bool(cond[B - len(rows):].all()) else None
+        context = self.object_in(object_tokens[rows] if tail is None else object_tokens[tail:])
+        kv = [block.cross_attn.keys_values(context) for block in self.blocks]     # (Bc, P, d)
+        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv], tail)
 
-    def forward(self, pose: torch.Tensor, link_latent: torch.Tensor, link_mask: torch.Tensor,
+    def link_context(self, link_latent: torch.Tensor, link_mask: torch.Tensor) -> LinkContext:
+        """The step-independent share of the robot tokens (:class:`LinkContext`).
+
+        Args:
+            link_latent: (B, L, link_latent) frozen encoder token of each link (values at
+                padded links ignored).
+            link_mask: (B, L) bool, True = valid link.
+        """
+        cfg = self.cfg
+        if link_latent.shape != (*link_mask.shape, cfg.link_latent):
+            raise InputError(f"link_latent {tuple(link_latent.shape)} does not match link_mask "
+                             f"{tuple(link_mask.shape)}",
+                             fix=f"pass link_latent (B, L, {cfg.link_latent})")
+        latent = torch.where(link_mask[..., None], link_latent, 0.0)
+        w = self.robot_in.weight                                # (d, pose_dim + d_link)
+        features = F.linear(self.link_mlp(latent), w[:, cfg.pose_dim:], self.robot_in.bias)
+        return LinkContext(features, link_mask)
+
+    def forward(self, pose: torch.Tensor, link_latent: torch.Tensor | None,
+                link_mask: torch.Tensor,
                 t: torch.Tensor, object_tokens: torch.Tensor | None = None,
                 cond: torch.Tensor | None = None, *,
-                context: ObjectContext | None = None) -> torch.Tensor:
+                context: ObjectContext | None = None,
+                links: LinkContext | None = None) -> torch.Tensor:
         """Predict the noise added to every valid link's pose.
 
         Args:
             pose: (B, L, 6) noisy poses p^(m) = [t̃ (3), r̃ (3)] (object-centric frame).
-            link_latent: (B, L, link_latent) frozen encoder token of each link.
+            link_latent: (B, L, link_latent) frozen encoder token of each link (None when
+                ``links`` is given).
             link_mask: (B, L) bool, True = valid link, False = padding; every example needs at
                 least one valid link. Values at padded positions are ignored.
             t: (B,) long diffusion step index in [0, T).
@@ -254,16 +323,20 @@ class SomoDenoiser(nn.Module):
                 ``object_tokens`` is given, else all False.
             context: :meth:`object_context` of (object_tokens, cond), computed once and reused
                 over the denoising steps (then ``object_tokens`` / ``cond`` are not needed).
+            links: :meth:`link_context` of (link_latent, link_mask), computed once and reused
+                over the steps (then ``link_latent`` is not read and may be None).
 
         Returns:
             (B, L, 6) predicted noise [ε̂^t (3), ε̂^r (3)]; zero at padded links.
         """
         cfg = self.cfg
         B, L = link_mask.shape
-        if pose.shape != (B, L, cfg.pose_dim) or link_latent.shape != (B, L, cfg.link_latent) \
-                or t.shape != (B,):
+        latent_ok = links is not None or (link_latent is not None and
+                                          link_latent.shape == (B, L, cfg.link_latent))
+        if pose.shape != (B, L, cfg.pose_dim) or not latent_ok or t.shape != (B,):
             raise InputError(f"denoiser inputs disagree: pose {tuple(pose.shape)}, link_latent "
-                             f"{tuple(link_latent.shape)}, link_mask {tuple(link_mask.shape)}, "
+                             f"{None if link_latent is None else tuple(link_latent.shape)}, "
+                             f"link_mask {tuple(link_mask.shape)}, "
                              f"t {tuple(t.shape)}",
                              fix=f"pass pose (B, L, {cfg.pose_dim}), link_latent "
                                  f"(B, L, {cfg.link_latent}), link_mask (B, L), t (B,)")
@@ -283,15 +356,23 @@ class SomoDenoiser(nn.Module):
             context = self.object_context(object_tokens, cond)
 
         valid = link_mask[..., None]
+        if links is None:
+            links = self.link_context(link_latent, link_mask)
+        elif links.features.shape != (B, L, cfg.width) or (
+                links.link_mask is not link_mask and not torch.equal(links.link_mask, link_mask)):
+            raise InputError(f"link context {tuple(links.features.shape)} does not match the "
+                             f"batch ({B}, {L})", fix="compute it from this batch's link_latent")
         pose = torch.where(valid, pose, 0.0)
-        link_latent = torch.where(valid, link_latent, 0.0)
-        x = self.robot_in(torch.cat([pose, self.link_mlp(link_latent)], dim=-1))  # (B, L, d)
-        c = self.time_mlp(timestep_embedding(t, cfg.time_embed).to(x.dtype))    # (B, d)
+        w = self.robot_in.weight
+        x = links.features + F.linear(pose, w[:, :cfg.pose_dim])                 # (B, L, d)
+        if bool((t == t[0]).all()):             # one step for the whole batch: one embedding
+            t = t[:1]
+        c = self.time_mlp(timestep_embedding(t, cfg.time_embed).to(x.dtype))    # (B | 1, d)
         for i, block in enumerate(self.blocks):
             kv = (context.keys[i], context.values[i]) if context.rows.numel() else (None, None)
-            x = block(x, c, link_mask, context.rows, *kv)
+            x = block(x, c, link_mask, context.rows, *kv, context.tail)
         shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
-        h = modulate(self.norm_out(x), shift, scale)
+        h = adaln(x, shift, scale)
         eps = torch.cat([self.head_translation(h), self.head_rotation(h)], dim=-1)
         return torch.where(valid, eps, 0.0)
 

@@ -14,7 +14,7 @@ import math
 import torch
 
 from pipeline.core.errors import InputError
-from pipeline.somo.denoiser import ObjectContext, SomoDenoiser
+from pipeline.somo.denoiser import LinkContext, ObjectContext, SomoDenoiser
 from pipeline.somo.schedule import DDPMSchedule, check_eta
 
 
@@ -27,7 +27,8 @@ def check_scale(scale: float) -> None:
 
 def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Tensor,
                  link_mask: torch.Tensor, t: torch.Tensor, object_tokens: torch.Tensor | None,
-                 scale: float, *, context: ObjectContext | None = None) -> torch.Tensor:
+                 scale: float, *, context: ObjectContext | None = None,
+                 links: LinkContext | None = None) -> torch.Tensor:
     """Eq. 8 with one batched forward of 2B examples.
 
     Args:
@@ -38,6 +39,8 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
         scale: guidance scale s (finite; 0 = unconditional, 1 = conditional).
         context: :func:`guidance_context` of the object tokens, computed once per sampling run
             (then ``object_tokens`` may be None).
+        links: the model's :meth:`~SomoDenoiser.link_context` of the 2B batch (link_latent /
+            link_mask repeated twice), computed once per sampling run.
 
     Returns:
         (B, L, 6) guided noise (1 − s)·ε̂(uncond) + s·ε̂(cond); zero at padded links.
@@ -49,8 +52,10 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
                              fix="pass object_tokens, or call the model with cond all False")
         context = guidance_context(model, object_tokens)
     B = pose.shape[0]
-    eps = model(pose.repeat(2, 1, 1), link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1),
-                t.repeat(2), context=context)
+    if links is None:
+        links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
+    eps = model(pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2), context=context,
+                links=links)
     eps_uncond, eps_cond = eps[:B], eps[B:]
     return (1 - scale) * eps_uncond + scale * eps_cond
 
@@ -92,14 +97,18 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
     valid = link_mask[..., None].to(link_latent.dtype)
     x = torch.randn((B, L, model.cfg.pose_dim), generator=generator, device=link_latent.device,
                     dtype=link_latent.dtype) * valid
-    context = guidance_context(model, object_tokens) if object_tokens is not None else None
+    if object_tokens is None:
+        context, links = None, model.link_context(link_latent, link_mask)
+    else:
+        context = guidance_context(model, object_tokens)
+        links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
     for i, t in enumerate(timesteps):
         t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
         tt = torch.full((B,), t, dtype=torch.long, device=link_latent.device)
         if object_tokens is None:
-            eps = model(x, link_latent, link_mask, tt)
+            eps = model(x, None, link_mask, tt, links=links)
         else:
             eps = guided_noise(model, x, link_latent, link_mask, tt, None, scale,
-                               context=context)
+                               context=context, links=links)
         x = schedule.ddim_step(x, eps, t, t_prev, eta, generator) * valid
     return x

@@ -1,8 +1,11 @@
 """Sampling grasps with SOMO: guided DDIM → per-link poses → un-normalise → batched IK.
 
 For every requested (hand, object) pair, ``n`` examples are drawn; examples of all pairs are
-batched together (hands padded to the batch's longest) for the denoiser, then grouped per hand
-for inverse kinematics (:func:`pipeline.hands.ik.solve_ik`). Poses come back in the object frame:
+batched together for the denoiser — across objects, and across hands with the same number of
+links: a padded link costs the denoiser as much as a real one (the default hands' 21, 17, 13 and
+5 links padded to 21 in one batch would be 47 % padding), so batches do not mix link counts
+(the model itself takes mixed, padded batches; :func:`batches`) — then grouped per hand for
+inverse kinematics (:func:`pipeline.hands.ik.solve_ik`). Poses come back in the object frame:
 ``t = t̃ · s_O + c_O``, ``r = r̃ · π`` with the c_O / s_O of the point set the object tokens were
 computed from (the full cloud, or a partial view's own). Times are measured per batch and shared
 equally by its grasps (sampling and IK separately).
@@ -83,6 +86,17 @@ class PairSamples:
     ik_seconds: np.ndarray
 
 
+def batches(lengths: list[int], size: int) -> list[list[int]]:
+    """Denoiser batches of example indices: examples grouped by their hand's link count
+    ``lengths[i]`` (longest first, input order within a group), each group cut into batches of
+    at most ``size``."""
+    out = []
+    for L in sorted(set(lengths), reverse=True):
+        group = [i for i, n in enumerate(lengths) if n == L]
+        out += [group[s:s + size] for s in range(0, len(group), size)]
+    return out
+
+
 def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],
                       conditions: list[ObjectCondition], pairs: list[tuple[int, int]], n: int,
                       cfg: SampleConfig, generator: torch.Generator
@@ -95,8 +109,9 @@ def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[H
     examples = [(p, k) for p in range(len(pairs)) for k in range(n)]
     out = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
     secs = np.zeros(len(examples))
-    for s in range(0, len(examples), cfg.batch_size):
-        chunk = examples[s:s + cfg.batch_size]
+    lengths = [len(hands[pairs[p][0]].link_names) for p, _ in examples]
+    for batch in batches(lengths, cfg.batch_size):
+        chunk = [examples[e] for e in batch]
         B = len(chunk)
         Lb = max(len(hands[pairs[p][0]].link_names) for p, _ in chunk)
         C = hands[0].latent.shape[1]
@@ -117,7 +132,7 @@ def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[H
                          steps=cfg.steps, eta=cfg.eta, scale=cfg.guidance, generator=generator)
         metric = denormalise_poses(x0.cpu().double(), torch.tensor(np.stack(centers)),
                                    torch.tensor(scales, dtype=torch.float64))
-        secs[s:s + B] = (time.perf_counter() - t0) / B
+        secs[batch] = (time.perf_counter() - t0) / B
         for i, (p, k) in enumerate(chunk):
             L = out[p].shape[1]
             out[p][k] = metric[i, :L].numpy()
