@@ -1,6 +1,6 @@
 """What SOMO learns on this machine: the two learning checks of the model, with their figures.
 
-    python bench/somo.py prior   [--hand H] [--steps N] [--n 200]
+    python bench/somo.py prior   [--hand H] [--steps N] [--n 200] [--lr-gamma G]
     python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
 
 Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
@@ -49,9 +49,9 @@ from pipeline.somo.train import train  # noqa: E402
 A = ROOT / "artifacts"
 
 
-def _train(data, steps: int, batch: int, lr: float, seed: int = 0):
+def _train(data, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0):
     cfg = TrainConfig(steps=steps, batch_size=batch, lr=lr, lr_step_size=max(1, steps // 3),
-                      checkpoint_every=steps, seed=seed, prior_fraction=0.5)
+                      lr_gamma=gamma, checkpoint_every=steps, seed=seed, prior_fraction=0.5)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         res = train(data, preset("cpu"), DiffusionConfig(), cfg, checkpoint=Path(d) / "s",
@@ -89,7 +89,7 @@ def prior(a) -> None:
             from pipeline.somo.denoiser import SomoDenoiser
             m = SomoDenoiser(preset("cpu")).eval()
         else:
-            m = _train(data, a.steps, a.batch, a.lr).eval()
+            m = _train(data, a.steps, a.batch, a.lr, a.lr_gamma).eval()
         x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps,
                          generator=torch.Generator().manual_seed(1))
         vec = denormalise_poses(x0.double(), torch.zeros(a.n, 3, dtype=torch.float64),
@@ -118,7 +118,7 @@ def overfit(a) -> None:
                                   split=ObjectSplit((a.object,), ()), annotation_free=[],
                                   prior_hands=[a.hand])
     print(f"overfit: {a.hand} × {a.object}, {len(data.gt_hand)} stable grasps")
-    model = _train(data, a.steps, a.batch, a.lr).eval()
+    model = _train(data, a.steps, a.batch, a.lr, a.lr_gamma).eval()
     o = data.objects[0]
     cond = ObjectCondition(a.object, condition_tokens(o.tokens[0], o.scale[0]), o.center[0],
                            float(o.scale[0]))
@@ -146,6 +146,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-gamma", type=float, default=0.8,
+                    help="StepLR factor, applied at 1/3 and 2/3 of the steps")
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--ddim-steps", type=int, default=100)
     a = ap.parse_args()

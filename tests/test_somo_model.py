@@ -176,8 +176,8 @@ def test_unconditional_output_ignores_object_tokens(model):
 
 def test_sampling_shortcuts_equal_the_general_path(model):
     """The batch-wide timestep modulation (every example at one step), the cross-attention on
-    the batch's last rows (the guided 2B layout) and a reused link context give the general
-    path's prediction: a row's output does not depend on which of them its batch took."""
+    the batch's last rows (the guided 2B layout), a reused link context and the attention
+    without autograd give the general path's prediction: a row's output does not depend on which of them its batch took."""
     pose, latent, mask, _, obj = inputs([7, 4, 7], seed=5)
     t = torch.full((3,), 417)
     cond = torch.tensor([False, True, True])                   # conditioned rows last
@@ -197,6 +197,9 @@ def test_sampling_shortcuts_equal_the_general_path(model):
     links = model.link_context(latent, mask)
     torch.testing.assert_close(model(pose, None, mask, t, obj, cond, links=links), fast,
                                atol=1e-6, rtol=1e-6)
+    with torch.no_grad():                   # per-head products on strided slices, −∞ bias
+        torch.testing.assert_close(model(pose, latent, mask, t, obj, cond), fast,
+                                   atol=1e-5, rtol=1e-5)
     with pytest.raises(InputError):
         model(pose, None, mask, t, obj, cond)                  # neither latent nor context
     with pytest.raises(InputError):

@@ -94,21 +94,39 @@ class Mlp(nn.Module):
         return self.fc2(F.silu(self.fc1(x)))
 
 
-def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
            key_mask: torch.Tensor | None = None) -> torch.Tensor:
-    """softmax(q kᵀ / √d) v. q: (B, H, N, d_h); k, v: (B, H, M, d_h); key_mask: (B, 1, 1, M)
-    bool, True = may be attended to → (B, H, N, d_h).
+    """Multi-head softmax(q kᵀ / √d_h) v. q: (B, N, d); k, v: (B, M, d), head h being channels
+    h·d_h … (h + 1)·d_h − 1 (d_h = d / heads) of each; key_mask: (B, M) bool, True = may be
+    attended to → (B, N, d), the heads side by side.
 
-    Training (autograd on) uses torch's fused kernel; without autograd the plain matrix
-    products, about twice as fast on CPU for the few links and object tokens of a hand
-    (measured: 6.7 vs 16.3 ms for 512 × 4 heads × 22 links with a mask; the fused kernel is
-    faster with its backward pass, 43 vs 57 ms)."""
+    Training (autograd on) uses torch's fused kernel on the (B, H, N, d_h) view. Without
+    autograd, each head's two products run on strided slices of q, k, v (batched GEMMs take the
+    row stride as it is), with the mask as an additive −∞ bias: no head-major copies of q, k, v
+    or of the output, which made about a fifth of the sampling time (measured, 512 × 4 heads ×
+    22 links: 6–8 vs 7–11 ms on 2 threads, 11 vs 15–28 ms on one; the same numbers to the
+    last bit). The fused kernel is faster with its backward pass (43 vs 57 ms)."""
+    B, N, d = q.shape
+    dh = d // heads
     if torch.is_grad_enabled():
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
-    s = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
-    if key_mask is not None:
-        s = s.masked_fill(~key_mask, float("-inf"))
-    return s.softmax(-1) @ v
+        def split(x: torch.Tensor) -> torch.Tensor:
+            return x.unflatten(-1, (heads, dh)).transpose(1, 2)        # (B, H, ·, d_h)
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(split(q), split(k), split(v), attn_mask=mask)
+        return out.transpose(1, 2).reshape(B, N, d)
+    if key_mask is None:
+        bias = q.new_zeros(1, 1, 1).expand(B, N, k.shape[1])
+        beta = 0.0
+    else:
+        bias = q.new_zeros(B, 1, k.shape[1]).masked_fill(~key_mask[:, None], float("-inf"))
+        beta = 1.0
+    outs = []
+    for h in range(heads):
+        c = slice(h * dh, (h + 1) * dh)
+        s = torch.baddbmm(bias, q[..., c], k[..., c].transpose(1, 2), beta=beta,
+                          alpha=dh ** -0.5)
+        outs.append(torch.bmm(s.softmax(-1), v[..., c]))
+    return torch.cat(outs, dim=-1)
 
 
 class SelfAttention(nn.Module):
@@ -123,10 +141,8 @@ class SelfAttention(nn.Module):
     def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
         """x: (B, L, d); key_mask: (B, L) bool, True = a valid link that may be attended to →
         (B, L, d). Padded keys get zero weight, so they cannot influence any query."""
-        B, L, d = x.shape
-        q, k, v = self.qkv(x).view(B, L, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        out = attend(q, k, v, key_mask[:, None, None, :])
-        return self.out(out.transpose(1, 2).reshape(B, L, d))
+        q, k, v = self.qkv(x).chunk(3, dim=-1)
+        return self.out(attend(q, k, v, self.heads, key_mask))
 
 
 class CrossAttention(nn.Module):
@@ -140,25 +156,21 @@ class CrossAttention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def keys_values(self, context: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """context: (B, P, d) object features → keys, values (B, H, P, d / H) each."""
-        B, P, d = context.shape
-        H = self.heads
-        k, v = self.kv(context).view(B, P, 2, H, d // H).permute(2, 0, 3, 1, 4)
+        """context: (B, P, d) object features → keys, values (B, P, d) each (heads side by
+        side, as :func:`attend` takes them)."""
+        k, v = self.kv(context).chunk(2, dim=-1)
         return k, v
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, d) queries; k, v: (B, H, P, d / H) from :meth:`keys_values` → (B, L, d)."""
-        B, L, d = x.shape
-        q = self.q(x).view(B, L, self.heads, d // self.heads).transpose(1, 2)
-        out = attend(q, k, v)
-        return self.out(out.transpose(1, 2).reshape(B, L, d))
+        """x: (B, L, d) queries; k, v: (B, P, d) from :meth:`keys_values` → (B, L, d)."""
+        return self.out(attend(self.q(x), k, v, self.heads))
 
 
 @dataclass
 class ObjectContext:
     """The object side of the cross-attention, computed once per batch of object tokens and
     reused at every denoising step (it does not depend on the step): ``rows`` (Bc,) long, the
-    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, H, P, d / H);
+    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, P, d);
     ``tail``: the index of the first conditioned row when they are the batch's last Bc rows
     (``rows`` = tail … B − 1, as in the guided 2B batch), else None."""
 
@@ -198,7 +210,7 @@ class SomoBlock(nn.Module):
                 tail: int | None = None) -> torch.Tensor:
         """x: (B, L, d) link features; c: (B, d) timestep embedding c_m, or (1, d) when every
         example is at the same step; link_mask: (B, L) bool True = valid link; rows: (Bc,)
-        long, the conditioned examples; k, v: (Bc, H, P, d / H) their object keys / values;
+        long, the conditioned examples; k, v: (Bc, P, d) their object keys / values;
         tail: ``rows[0]`` when the rows are the batch's last Bc (:class:`ObjectContext`). The cross-attention branch runs for those rows only: for the others
         (unconditional) it is skipped, i.e. contributes exactly 0 → (B, L, d)."""
         (shift1, scale1, gate1, shift2, scale2, gate2,
