@@ -6,7 +6,7 @@
 Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
 
 - ``prior``: train on one hand's morphology-prior samples only (no object, no GT), then sample
-  unconditionally: after IK, the mean link residual (mm) and the PF rate (IK not converged) —
+  unconditionally (η = 1, the default sampler, and η = 0): after IK, the mean link residual (mm) and the PF rate (IK not converged) —
   the model learned the hand's morphology, not noise, when the residual is a few mm. The untrained
   model's figures are printed beside them.
 - ``overfit``: one hand × one object × its stable grasps of the filter output (up to 16), trained
@@ -90,13 +90,15 @@ def prior(a) -> None:
             m = SomoDenoiser(preset("cpu")).eval()
         else:
             m = _train(data, a.steps, a.batch, a.lr, a.lr_gamma).eval()
-        x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps,
-                         generator=torch.Generator().manual_seed(1))
-        vec = denormalise_poses(x0.double(), torch.zeros(a.n, 3, dtype=torch.float64),
-                                torch.full((a.n,), data.s_ref, dtype=torch.float64))
-        res, rot, pf, ms = _ik_figures(kin, vec)
-        print(f"  {name:10s} unconditional samples after IK: mean link residual {res:.2f} mm, "
-              f"{rot:.1f} deg, PF {pf:.1f} %, IK {ms:.2f} ms/grasp")
+        for eta in (1.0, 0.0):                 # the ancestral sampler (the default), DDIM
+            x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps, eta=eta,
+                             generator=torch.Generator().manual_seed(1))
+            vec = denormalise_poses(x0.double(), torch.zeros(a.n, 3, dtype=torch.float64),
+                                    torch.full((a.n,), data.s_ref, dtype=torch.float64))
+            res, rot, pf, ms = _ik_figures(kin, vec)
+            print(f"  {name:10s} eta {eta:.0f}: unconditional samples after IK: mean link "
+                  f"residual {res:.2f} mm, {rot:.1f} deg, PF {pf:.1f} %, IK {ms:.2f} ms/grasp",
+                  flush=True)
 
 
 def overfit(a) -> None:
