@@ -1,7 +1,7 @@
 """What SOMO learns on this machine: the two learning checks of the model, with their figures.
 
     python bench/somo.py prior   [--hand H] [--steps N] [--n 200] [--lr-gamma G]
-    python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
+    python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32] [--grasps F]
 
 Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
 
@@ -105,7 +105,7 @@ def overfit(a) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    t = pq.read_table(A / "filter" / "grasps.parquet")
+    t = pq.read_table(a.grasps)
     m = np.array(t.column("stable").to_pylist()) & \
         (np.array(t.column("hand").to_pylist()) == a.hand) & \
         (np.array(t.column("object").to_pylist()) == a.object)
@@ -137,7 +137,23 @@ def overfit(a) -> None:
     print(f"  {a.n} samples after IK: link distance to the nearest training grasp "
           f"median {near.median():.1f} mm, mean {near.mean():.1f} mm; IK converged "
           f"{100 * res.converged.mean():.0f} %, IK residual {res.position_error.mean() * 1e3:.2f}"
-          f" mm")
+          f" mm", flush=True)
+    # the stability test of the samples, as `evaluate` runs it (evaluation mode, pybullet)
+    from pipeline.evaluation.run import simulate_grasps
+    from pipeline.physics.pair_assets import PhysicsAssets
+    from pipeline.physics.stability import Protocol
+    from pipeline.somo.sampler import samples_table
+
+    table = samples_table([res], SampleConfig(steps=a.ddim_steps), -1, source="bench")
+    assets = PhysicsAssets(A / "hands.zarr", A / "objects.zarr", ROOT / "data" / "hands", ROOT,
+                           ROOT / ".cache" / "physics")
+    with tempfile.TemporaryDirectory() as d:
+        out = simulate_grasps(table, assets, Protocol(), out_path=Path(d) / "f.parquet",
+                              workers=2)
+    stable = np.array(out.column("stable").to_pylist())
+    ok = stable & res.converged
+    print(f"  stability test (evaluation mode): {int(stable.sum())} / {a.n} stable, success "
+          f"(stable and IK converged) {100 * ok.mean():.0f} %; the training grasps: all stable")
 
 
 def main() -> None:
@@ -145,6 +161,8 @@ def main() -> None:
     ap.add_argument("what", choices=["prior", "overfit"])
     ap.add_argument("--hand", default="gen_three_finger")
     ap.add_argument("--object", default="somo+box_4cm")
+    ap.add_argument("--grasps", type=Path, default=A / "filter" / "grasps.parquet",
+                    help="overfit: a filter output holding the pair's stable grasps")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)

@@ -81,8 +81,19 @@ _KINEMATICS: dict[tuple[str, str], HandKinematics] = {}
 
 
 def run_pair(task: PairTask) -> PairResult:
-    """Synthesise one pair (in this process or a worker) on one torch thread."""
+    """Synthesise one pair (in this process or a worker) on one torch thread; the caller's
+    thread count is restored after (in the main process it decides other stages' numbers: a
+    GEMM's rounding depends on its thread count, so a leaked count made a second ``evaluate``
+    in the same process sample differently from the first)."""
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _synthesise_pair(task)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _synthesise_pair(task: PairTask) -> PairResult:
     sh = read_hand(Path(task.hands_store), task.hand)
     key = (task.hands_store, task.hand)
     if key not in _KINEMATICS:
