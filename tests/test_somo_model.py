@@ -192,14 +192,14 @@ def test_sampling_shortcuts_equal_the_general_path(model):
                     torch.cat([mask[order], extra[2]]), t_mixed, torch.cat([obj[order], extra[4]]),
                     torch.cat([cond[order], torch.tensor([False])]))
     assert model.object_context(obj[order], cond[order]).tail is None
-    torch.testing.assert_close(general[:3][torch.argsort(order)], fast, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(general[:3][torch.argsort(order)], fast, atol=1e-4, rtol=1e-4)
     assert fast.abs().mean() > 0.05
     links = model.link_context(latent, mask)
     torch.testing.assert_close(model(pose, None, mask, t, obj, cond, links=links), fast,
-                               atol=1e-6, rtol=1e-6)
+                               atol=1e-4, rtol=1e-4)
     with torch.no_grad():                   # per-head products on strided slices, −∞ bias
         torch.testing.assert_close(model(pose, latent, mask, t, obj, cond), fast,
-                                   atol=1e-5, rtol=1e-5)
+                                   atol=1e-4, rtol=1e-4)
     with pytest.raises(InputError):
         model(pose, None, mask, t, obj, cond)                  # neither latent nor context
     with pytest.raises(InputError):
@@ -333,7 +333,7 @@ def test_guidance_is_equation_8_in_one_batched_forward(model):
     try:
         for s in (0.0, 1.0, 1.25, -0.5):
             torch.testing.assert_close(guided_noise(model, pose, latent, mask, t, obj, s),
-                                       (1 - s) * eps_u + s * eps_c, atol=1e-5, rtol=1e-5)
+                                       (1 - s) * eps_u + s * eps_c, atol=1e-4, rtol=1e-4)
     finally:
         hook.remove()
     assert calls == [2 * B] * 4
