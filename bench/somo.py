@@ -1,17 +1,21 @@
 """What SOMO learns on this machine: the two learning checks of the model, with their figures.
 
     python bench/somo.py prior   [--hand H] [--steps N] [--n 200] [--lr-gamma G]
-    python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32] [--grasps F]
+    python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
+                                 [--grasps F | --synthesize N]
 
 Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
 
 - ``prior``: train on one hand's morphology-prior samples only (no object, no GT), then sample
-  unconditionally (η = 1, the default sampler, and η = 0): after IK, the mean link residual (mm) and the PF rate (IK not converged) —
-  the model learned the hand's morphology, not noise, when the residual is a few mm. The untrained
-  model's figures are printed beside them.
-- ``overfit``: one hand × one object × its stable grasps of the filter output (up to 16), trained
+  unconditionally (η = 1, the default sampler, and η = 0): after IK, the mean link residual (mm)
+  and the PF rate (IK not converged) — the model learned the hand's morphology, not noise, when
+  the residual is a few mm. The untrained model's figures are printed beside them.
+- ``overfit``: one hand × one object × its stable grasps of a filter output (up to 16), trained
   until it fits them; samples after IK: distance of each sampled grasp's links to the nearest
-  training grasp's (mm), and the stability test's success rate on the samples.
+  training grasp's (mm), and the stability test's success rate on the samples. The default data
+  has at most 4 stable grasps per pair: ``--synthesize N`` makes N grasps of the pair with the
+  augment library (seed 7) and filters them (dataset mode, default protocol) first, kept in
+  ``.cache/bench/overfit/``.
 
 Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
 """
@@ -101,11 +105,44 @@ def prior(a) -> None:
                   flush=True)
 
 
+def synthesised_pair(hand: str, object_id: str, n: int) -> Path:
+    """n grasps of (hand, object) synthesised by the augment library and filtered (dataset
+    mode, default protocol, pybullet): the filter output, made once and kept."""
+    from pipeline.grasps.store import write_grasps
+    from pipeline.grasps.table import grasp_table, hand_meta
+    from pipeline.hands.store import read_hand
+    from pipeline.objects.store import read_object
+    from pipeline.physics.filter import filter_table, finish
+    from pipeline.physics.pair_assets import PhysicsAssets
+    from pipeline.physics.stability import Protocol
+    from pipeline.synthesis.optimize import SynthesisConfig, synthesize
+
+    folder = ROOT / ".cache" / "bench" / "overfit"
+    out = folder / f"{hand}_{object_id}_{n}.parquet"
+    if out.is_file():
+        return out
+    folder.mkdir(parents=True, exist_ok=True)
+    sh = read_hand(A / "hands.zarr", hand)
+    r = synthesize(HandKinematics(sh.kinematic_spec()), sh, read_object(A / "objects.zarr",
+                                                                         object_id),
+                   n, SynthesisConfig(), seed=7)
+    table = grasp_table(hand, object_id, r.root_pose, r.q, source="bench", source_format="synth",
+                        version="bench")
+    assets = PhysicsAssets(A / "hands.zarr", A / "objects.zarr", ROOT / "data" / "hands", ROOT,
+                           ROOT / ".cache" / "physics")
+    run = filter_table(table, assets, Protocol(), out_path=out, selection={"bench": out.name},
+                       chunk=32, workers=2, dataset_mode=True)
+    write_grasps(run.result, out, {hand: hand_meta(sh)})
+    finish(out)
+    return out
+
+
 def overfit(a) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    t = pq.read_table(a.grasps)
+    grasps = synthesised_pair(a.hand, a.object, a.synthesize) if a.synthesize else a.grasps
+    t = pq.read_table(grasps)
     m = np.array(t.column("stable").to_pylist()) & \
         (np.array(t.column("hand").to_pylist()) == a.hand) & \
         (np.array(t.column("object").to_pylist()) == a.object)
@@ -163,6 +200,8 @@ def main() -> None:
     ap.add_argument("--object", default="somo+box_4cm")
     ap.add_argument("--grasps", type=Path, default=A / "filter" / "grasps.parquet",
                     help="overfit: a filter output holding the pair's stable grasps")
+    ap.add_argument("--synthesize", type=int, default=0,
+                    help="overfit: synthesise and filter this many grasps of the pair first")
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)
