@@ -2,10 +2,11 @@
 
 For the ``allegro`` and ``shadow`` hands of ../shared/assets/hands on a fixed grasp set —
 grasps synthesised once by the augment library (seed 0, ``N_PER_OBJECT`` per object on 5 objects
-of ../shared/assets/objects) and kept in .cache/bench/filter/ — runs the real CLI with 2
-workers and with 1 and prints tests/s of the simulation phase, wall time of the whole command
-and the stable fraction; then the same grasps in this process without workers, the reference
-for how fast the machine is at that moment (a shared VM's speed drifts).
+of ../shared/assets/objects) and kept in .cache/bench/filter/ — runs the real CLI (the
+installed ``somo-data`` script) with 2 workers and with 1 and prints tests/s of the simulation
+phase, wall time of the whole command and the stable fraction; then the same grasps in this
+process without workers, the reference for how fast the machine is at that moment (a shared
+VM's speed drifts).
 
 ``--simulator both`` runs every measurement in pybullet and in MuJoCo, one after the other on
 the same grasps, and prints them side by side with the ratio MuJoCo / pybullet of tests/s and
@@ -67,12 +68,22 @@ def filtered_path(proj: Path, grasps: Path, workers: int, simulator: str) -> Pat
     return proj / f"filtered_{grasps.stem}_{workers}_{simulator}.parquet"
 
 
+def somo_data() -> list[str]:
+    """The command users run: the installed ``somo-data`` console script beside this Python
+    (its spawned workers re-run that script first, see stages/launcher.py), else the same entry
+    point through ``python -c``."""
+    script = Path(sys.executable).with_name("somo-data")
+    if script.is_file():
+        return [str(script)]
+    return [sys.executable, "-c", "from stages.launcher import main; main()"]
+
+
 def run_filter(proj: Path, grasps: Path, workers: int, simulator: str = "pybullet"
                ) -> tuple[float, float, str]:
     env = {k: v for k, v in os.environ.items() if k != "SOMO_ROOT"}
     out = filtered_path(proj, grasps, workers, simulator)
     t = time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", "from stages.cli import app; app()", "filter",
+    r = subprocess.run([*somo_data(), "filter",
                         "--grasps", str(grasps), "--out", str(out), "--workers", str(workers),
                         "--simulator", simulator],
                        cwd=proj, env=env, capture_output=True, text=True, check=True)

@@ -15,7 +15,7 @@ FLOORS = {
     "pipeline.hands": 4, "pipeline.objects": 4,
     "pipeline.grasps": 5, "pipeline.synthesis": 5, "pipeline.physics": 5, "pipeline.shape": 5,
     "pipeline.somo": 6, "pipeline.evaluation": 7, "pipeline.report": 8, "stages": 9,
-    "stages.cli": 10,
+    "stages.cli": 10, "stages.launcher": 11,
 }
 
 
@@ -113,3 +113,20 @@ def test_every_code_path_the_docs_name_exists():
             if not (ROOT / m.group(1)).is_file():
                 missing.append(f"{doc}: {m.group(1)}")
     assert not missing, "paths named in the docs that do not exist:\n" + "\n".join(missing)
+
+
+def test_console_script_target_imports_nothing():
+    """``somo-data``'s target module imports no library: spawned workers re-run the console
+    script before their task, and with ``stages.cli`` as its target each one imported torch,
+    typer and every stage first (``stages/launcher.py``)."""
+    import subprocess
+    import sys
+    import tomllib
+
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["somo-data"] == "stages.launcher:main"
+    code = ("import sys, stages.launcher; print(sorted(m for m in sys.modules "
+            "if m.split('.')[0] in ('torch', 'typer', 'numpy', 'stages', 'pipeline')))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "['stages', 'stages.launcher']"

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -30,7 +31,14 @@ from pipeline.physics.closing_targets import (
 )
 from pipeline.physics.pair_assets import PhysicsAssets
 from pipeline.physics.resume_parts import ResumeParts, run_key
-from pipeline.physics.runner import PairAssets, RowResult, Unit, run_units
+from pipeline.physics.runner import (
+    PairAssets,
+    RowResult,
+    Unit,
+    WorkerPool,
+    pieces_of,
+    run_units,
+)
 from pipeline.physics.stability import Protocol
 from pipeline.physics.verdicts import assemble
 from pipeline.store.resume_parts import parts_folder
@@ -103,18 +111,38 @@ def filter_table(table: pa.Table, assets: PhysicsAssets, protocol: Protocol, *,
     run.units_resumed = len(unit_rows) - len(todo)
     run.resumed = table.num_rows - sum(len(r) for _, _, r in todo)
 
-    t_prep = time.perf_counter()
-    T_all = pose_matrices(table)
-    pair_assets: dict[tuple[str, str], PairAssets] = {}
-    units: list[Unit] = []
-    for pr in sorted({p for _, p, _ in todo}):
-        pair_assets[pr] = assets.pair(*pr)
-        units += [Unit(uid, pr, r) for uid, p, r in todo if p == pr]
-    run.setup_seconds = time.perf_counter() - t_prep
-    run.tested = sum(len(u.rows) for u in units)
-    if on_start is not None:
-        on_start(run.tested, run.resumed, run.units_resumed)
+    with ExitStack() as stack:
+        pool = None
+        n_pieces = pieces_of([len(r) for _, _, r in todo])
+        if executor == "local" and n_pieces:
+            # the workers spawn and import while the main process builds the assets below
+            pool = stack.enter_context(WorkerPool(min(workers, n_pieces), asdict(protocol),
+                                                  simulator, parts.folder))
+        t_prep = time.perf_counter()
+        T_all = pose_matrices(table)
+        pair_assets: dict[tuple[str, str], PairAssets] = {}
+        units: list[Unit] = []
+        for pr in sorted({p for _, p, _ in todo}):
+            pair_assets[pr] = assets.pair(*pr)
+            units += [Unit(uid, pr, r) for uid, p, r in todo if p == pr]
+        run.setup_seconds = time.perf_counter() - t_prep
+        run.tested = sum(len(u.rows) for u in units)
+        if on_start is not None:
+            on_start(run.tested, run.resumed, run.units_resumed)
+        _simulate(run, table, assets, protocol, T_all, ids, parts, units, pair_assets,
+                  on_row=on_row, simulator=simulator, executor=executor, address=address,
+                  workers=workers, pool=pool)
+    run.result = assemble(table, parts.tables(), protocol, dataset_mode, simulator)
+    return run
 
+
+def _simulate(run: FilterRun, table: pa.Table, assets: PhysicsAssets, protocol: Protocol,
+              T_all: np.ndarray, ids: np.ndarray, parts: ResumeParts, units: list[Unit],
+              pair_assets: dict[tuple[str, str], PairAssets], *, on_row, simulator: str,
+              executor: str, address: str | None, workers: int, pool: WorkerPool | None
+              ) -> None:
+    """The simulation phase of :func:`filter_table`: prepare, run and write every unit's part,
+    filling ``run``'s counts and ``sim_seconds``."""
     closers: dict[str, HandCloser] = {}
     extras: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # uid -> sign, pen, ids
 
@@ -161,12 +189,10 @@ def filter_table(table: pa.Table, assets: PhysicsAssets, protocol: Protocol, *,
             else:
                 run_units(units, pair_assets, asdict(protocol), workers=workers,
                           log_dir=parts.folder, prepare=prepare, on_row=row_done,
-                          on_unit=unit_done, simulator=simulator)
+                          on_unit=unit_done, simulator=simulator, pool=pool)
         finally:
             torch.set_num_threads(threads)
     run.sim_seconds = time.perf_counter() - t_sim
-    run.result = assemble(table, parts.tables(), protocol, dataset_mode, simulator)
-    return run
 
 
 def finish(out_path) -> None:

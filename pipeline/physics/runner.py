@@ -281,12 +281,68 @@ class _Pending:
         self.n_ready += 1
 
 
+class WorkerPool:
+    """The worker processes of one run, started before the work is known in full: their spawn
+    and imports (≈ 0.4 s on 2 cores) overlap the caller's setup instead of delaying the first
+    test. ``with WorkerPool(…) as pool:`` stops every worker on exit (those still alive after
+    5 s are killed); :func:`run_units` uses the pool and replaces a worker that died.
+
+    Args:
+        workers: processes to start (≥ 1).
+        protocol: :class:`~pipeline.physics.stability.Protocol` fields (a dict).
+        simulator: the engine (``pybullet`` | ``mujoco``).
+        log_dir: where each worker's C-level output goes (``worker-<slot>.log``).
+    """
+
+    def __init__(self, workers: int, protocol: dict, simulator: str, log_dir: Path) -> None:
+        self.protocol, self.simulator = protocol, simulator
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.ctx = mp.get_context("spawn")
+        self.outbox = self.ctx.Queue()
+        self.current = self.ctx.Array("q", [-1] * (2 * max(1, workers)), lock=False)
+        self.slots = [self._start(i) for i in range(max(1, workers))]
+
+    def _start(self, slot: int) -> _Slot:
+        return _Slot(self.ctx, slot, self.protocol, self.simulator, self.outbox, self.current,
+                     self.log_dir)
+
+    def replace(self, slot: int) -> _Slot:
+        """A fresh worker in ``slot`` (the one there died)."""
+        self.slots[slot] = self._start(slot)
+        return self.slots[slot]
+
+    def close(self) -> None:
+        """Ask every worker to stop; kill those still alive after 5 s."""
+        for s in self.slots:
+            if s.proc.is_alive():
+                s.inbox.put(None)
+        deadline = time.monotonic() + 5
+        for s in self.slots:
+            s.proc.join(max(0.0, deadline - time.monotonic()))
+            if s.proc.is_alive():
+                s.proc.kill()
+                s.proc.join()
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def pieces_of(row_counts: list[int], piece: int = PIECE) -> int:
+    """How many dispatches units of these row counts make (``piece`` rows each): more workers
+    than that would idle."""
+    return sum(-(-n // max(1, piece)) for n in row_counts if n)
+
+
 def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], protocol: dict, *,
               workers: int, log_dir: Path,
               prepare: Callable[[Unit], Unit],
               on_row: Callable[[int, RowResult], None],
               on_unit: Callable[[int], None], piece: int = PIECE,
-              simulator: str = "pybullet") -> None:
+              simulator: str = "pybullet", pool: WorkerPool | None = None) -> None:
     """Simulate every unit's rows in ``workers`` processes, ``piece`` rows per dispatch, each
     worker's world in the engine ``simulator`` (``pybullet`` | ``mujoco``).
 
@@ -294,20 +350,25 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
     process, ahead of need (two pieces per worker are kept ready while the workers simulate),
     so the preparation overlaps the simulation. ``on_row(uid, result)`` is called in the main
     process for every row (also for crashed rows); ``on_unit(uid)`` once all rows of a unit
-    have been reported. Returns when every row of every unit has a result.
+    have been reported. ``pool``: workers started earlier (:class:`WorkerPool`, same
+    ``protocol`` and ``simulator``; ``workers`` and ``log_dir`` are then its own), which the
+    caller closes; without it a pool of ``min(workers, pieces)`` is started and closed here.
+    Returns when every row of every unit has a result.
     """
-    log_dir = Path(log_dir)
-    log_dir.mkdir(parents=True, exist_ok=True)
-    ctx = mp.get_context("spawn")
-    outbox = ctx.Queue()
-    current = ctx.Array("q", [-1] * (2 * max(1, workers)), lock=False)
+    if pool is None:
+        n = min(workers, max(1, pieces_of([len(u.rows) for u in units], piece)))
+        with WorkerPool(n, protocol, simulator, log_dir) as own:
+            run_units(units, assets, protocol, workers=n, log_dir=log_dir, prepare=prepare,
+                      on_row=on_row, on_unit=on_unit, piece=piece, simulator=simulator,
+                      pool=own)
+        return
+    outbox, current = pool.outbox, pool.current
     remaining = {u.uid: set(u.rows.tolist()) for u in units}
     pending = _Pending([u for u in units if len(u.rows)], prepare, max(1, piece))
     for u in units:
         if not len(u.rows):
             on_unit(u.uid)
-    slots = [_Slot(ctx, i, protocol, simulator, outbox, current, log_dir)
-             for i in range(min(workers, max(1, pending.n_pieces)))]
+    slots = pool.slots
 
     def dispatch(s: _Slot) -> None:
         if not pending:
@@ -342,57 +403,44 @@ def run_units(units: list[Unit], assets: dict[tuple[str, str], PairAssets], prot
             if s.unit is not None and s.unit.uid == msg[2]:
                 dispatch(s)
 
-    try:
+    for s in slots:
+        dispatch(s)
+    while remaining:
+        try:
+            handle(outbox.get_nowait())
+            continue
+        except queue.Empty:
+            pass
+        if prefetch():
+            continue
+        try:
+            handle(outbox.get(timeout=_POLL))
+            continue
+        except queue.Empty:
+            pass
         for s in slots:
-            dispatch(s)
-        while remaining:
-            try:
-                handle(outbox.get_nowait())
+            if s.proc.is_alive() or s.unit is None:
                 continue
-            except queue.Empty:
-                pass
-            if prefetch():
-                continue
-            try:
-                handle(outbox.get(timeout=_POLL))
-                continue
-            except queue.Empty:
-                pass
+            while True:                          # what the dead worker did get out
+                try:
+                    handle(outbox.get_nowait())
+                except queue.Empty:
+                    break
+            unit = s.unit
+            left = remaining.get(unit.uid, set())
+            todo = np.array([r in left for r in unit.rows.tolist()], dtype=bool)
+            crashed = None
+            if current[2 * s.slot] == unit.uid and current[2 * s.slot + 1] in left:
+                crashed = int(current[2 * s.slot + 1])
+            elif todo.any():
+                crashed = int(unit.rows[todo][0])
+            why = f"the worker process died ({_signal_name(s.proc.exitcode)}) on this grasp"
+            if crashed is not None:
+                todo &= unit.rows != crashed
+                record(unit.uid, RowResult(crashed, "crashed", why))
+            if todo.any():
+                pending.put_back(unit.subset(todo))
+            dispatch(pool.replace(s.slot))
+        if pending and all(s.unit is None for s in slots):
             for s in slots:
-                if s.proc.is_alive() or s.unit is None:
-                    continue
-                while True:                          # what the dead worker did get out
-                    try:
-                        handle(outbox.get_nowait())
-                    except queue.Empty:
-                        break
-                unit = s.unit
-                left = remaining.get(unit.uid, set())
-                todo = np.array([r in left for r in unit.rows.tolist()], dtype=bool)
-                crashed = None
-                if current[2 * s.slot] == unit.uid and current[2 * s.slot + 1] in left:
-                    crashed = int(current[2 * s.slot + 1])
-                elif todo.any():
-                    crashed = int(unit.rows[todo][0])
-                why = f"the worker process died ({_signal_name(s.proc.exitcode)}) on this grasp"
-                if crashed is not None:
-                    todo &= unit.rows != crashed
-                    record(unit.uid, RowResult(crashed, "crashed", why))
-                if todo.any():
-                    pending.put_back(unit.subset(todo))
-                fresh = _Slot(ctx, s.slot, protocol, simulator, outbox, current, log_dir)
-                slots[s.slot] = fresh
-                dispatch(fresh)
-            if pending and all(s.unit is None for s in slots):
-                for s in slots:
-                    dispatch(s)
-    finally:
-        for s in slots:
-            if s.proc.is_alive():
-                s.inbox.put(None)
-        deadline = time.monotonic() + 5
-        for s in slots:
-            s.proc.join(max(0.0, deadline - time.monotonic()))
-            if s.proc.is_alive():
-                s.proc.kill()
-                s.proc.join()
+                dispatch(s)
