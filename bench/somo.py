@@ -3,6 +3,10 @@
     python bench/somo.py prior   [--hand H] [--steps N] [--n 200] [--lr-gamma G]
     python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
                                  [--grasps F | --synthesize N]
+    python bench/somo.py speed   [--set FIELD=VALUE,… …] [--repeats 3]
+
+Every command takes ``--preset NAME`` (default ``cpu``) and ``--set FIELD=VALUE,…`` (DenoiserConfig
+fields replacing the preset's; ``speed`` takes several, one configuration each).
 
 Run in a project whose stores are built (the default pipeline's ``dvc repro`` up to ``embed``).
 
@@ -16,6 +20,12 @@ Run in a project whose stores are built (the default pipeline's ``dvc repro`` up
   has at most 4 stable grasps per pair: ``--synthesize N`` makes N grasps of the pair with the
   augment library (seed 7) and filters them (dataset mode, default protocol) first, kept in
   ``.cache/bench/overfit/``.
+
+- ``speed``: guided DDIM (S = ``--ddim-steps``, CFG on) of an untrained denoiser of each
+  configuration on batches shaped like the default sample stage's (80 examples of each default
+  hand's link count, 21 / 17 / 13 / 5), ms per grasp; configurations interleaved, ``--repeats``
+  rounds, min and median (a shared VM's speed drifts, so compare within one run). IK is not
+  included (``bench/ik.py``).
 
 Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
 """
@@ -53,12 +63,28 @@ from pipeline.somo.train import train  # noqa: E402
 A = ROOT / "artifacts"
 
 
-def _train(data, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0):
+def _config(a, spec: str | None = None):
+    """The denoiser configuration of ``--preset`` with ``spec`` ("FIELD=VALUE,…") applied."""
+    from dataclasses import fields
+
+    from pipeline.somo.config import DenoiserConfig
+
+    kinds = {f.name: f.type for f in fields(DenoiserConfig)}
+    over = {}
+    for item in filter(None, (spec or "").split(",")):
+        k, v = item.split("=")
+        over[k] = float(v) if kinds[k] in ("float", float) else int(v)
+    return preset(a.preset, **over)
+
+
+def _train(data, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0,
+           config=None):
     cfg = TrainConfig(steps=steps, batch_size=batch, lr=lr, lr_step_size=max(1, steps // 3),
                       lr_gamma=gamma, checkpoint_every=steps, seed=seed, prior_fraction=0.5)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
-        res = train(data, preset("cpu"), DiffusionConfig(), cfg, checkpoint=Path(d) / "s",
+        res = train(data, config or preset("cpu"), DiffusionConfig(), cfg,
+                    checkpoint=Path(d) / "s",
                     run_key="bench", device=torch.device("cpu"))
         print(f"  trained {steps} steps of batch {batch} in {time.perf_counter() - t:.0f} s; "
               f"last-100 loss {np.nanmean(res.history[-100:, 1]):.3f}")
@@ -91,9 +117,10 @@ def prior(a) -> None:
         if model is None:
             torch.manual_seed(0)
             from pipeline.somo.denoiser import SomoDenoiser
-            m = SomoDenoiser(preset("cpu")).eval()
+            m = SomoDenoiser(_config(a, a.set[0] if a.set else None)).eval()
         else:
-            m = _train(data, a.steps, a.batch, a.lr, a.lr_gamma).eval()
+            m = _train(data, a.steps, a.batch, a.lr, a.lr_gamma,
+                       config=_config(a, a.set[0] if a.set else None)).eval()
         for eta in (1.0, 0.0):                 # the ancestral sampler (the default), DDIM
             x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps, eta=eta,
                              generator=torch.Generator().manual_seed(1))
@@ -157,7 +184,8 @@ def overfit(a) -> None:
                                   split=ObjectSplit((a.object,), ()), annotation_free=[],
                                   prior_hands=[a.hand])
     print(f"overfit: {a.hand} × {a.object}, {len(data.gt_hand)} stable grasps")
-    model = _train(data, a.steps, a.batch, a.lr, a.lr_gamma).eval()
+    model = _train(data, a.steps, a.batch, a.lr, a.lr_gamma,
+                   config=_config(a, a.set[0] if a.set else None)).eval()
     o = data.objects[0]
     cond = ObjectCondition(a.object, condition_tokens(o.tokens[0], o.scale[0]), o.center[0],
                            float(o.scale[0]))
@@ -193,9 +221,50 @@ def overfit(a) -> None:
           f"(stable and IK converged) {100 * ok.mean():.0f} %; the training grasps: all stable")
 
 
+SPEED_LINKS = (21, 17, 13, 5)       # the default hands' token links
+SPEED_BATCH = 80                    # 5 evaluation objects × 16 grasps per hand
+
+
+def speed(a) -> None:
+    from pipeline.somo.denoiser import SomoDenoiser, count_parameters
+
+    specs = [""] + [s for s in a.set if s]
+    sched = DDPMSchedule()
+    models = {}
+    for spec in specs:
+        torch.manual_seed(0)
+        m = SomoDenoiser(_config(a, spec)).eval()
+        with torch.no_grad():       # untrained AdaLN-Zero gates are 0: give every branch work
+            for p in m.parameters():
+                p.normal_(0.0, 0.05)
+        models[spec] = m
+    g = torch.Generator().manual_seed(0)
+    inputs = [(torch.randn(SPEED_BATCH, L, 64, generator=g),
+               torch.ones(SPEED_BATCH, L, dtype=torch.bool),
+               torch.randn(SPEED_BATCH, 64, 65, generator=g)) for L in SPEED_LINKS]
+    times = {spec: [] for spec in specs}
+    for _ in range(a.repeats):
+        for spec, m in models.items():
+            t = time.perf_counter()
+            for lat, mask, tok in inputs:
+                sample_ddim(m, sched, lat, mask, tok, steps=a.ddim_steps,
+                            generator=torch.Generator().manual_seed(1))
+            times[spec].append((time.perf_counter() - t) / (SPEED_BATCH * len(inputs)) * 1e3)
+    print(f"guided DDIM, S = {a.ddim_steps}, batches of {SPEED_BATCH} × {SPEED_LINKS} links, "
+          f"{torch.get_num_threads()} threads; preset {a.preset}")
+    for spec in specs:
+        ms = np.array(times[spec])
+        print(f"  {spec or '(preset)':40s} {count_parameters(models[spec]):>9,d} parameters  "
+              f"{ms.min():6.1f} ms/grasp min, {np.median(ms):6.1f} median", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["prior", "overfit"])
+    ap.add_argument("what", choices=["prior", "overfit", "speed"])
+    ap.add_argument("--preset", default="cpu", help="denoiser preset (pipeline/somo/config.py)")
+    ap.add_argument("--set", nargs="*", default=[],
+                    help="FIELD=VALUE,… DenoiserConfig overrides (speed: one configuration each)")
+    ap.add_argument("--repeats", type=int, default=3, help="speed: rounds")
     ap.add_argument("--hand", default="gen_three_finger")
     ap.add_argument("--object", default="somo+box_4cm")
     ap.add_argument("--grasps", type=Path, default=A / "filter" / "grasps.parquet",
@@ -211,7 +280,7 @@ def main() -> None:
     ap.add_argument("--ddim-steps", type=int, default=100)
     a = ap.parse_args()
     print(f"torch threads {torch.get_num_threads()}")
-    {"prior": prior, "overfit": overfit}[a.what](a)
+    {"prior": prior, "overfit": overfit, "speed": speed}[a.what](a)
 
 
 if __name__ == "__main__":
