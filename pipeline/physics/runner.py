@@ -13,7 +13,10 @@ engine, the OOM killer) the main process knows which grasp killed it: that row i
 An exception inside one test marks that row ``error`` and the worker goes on.
 
 Workers are started with ``spawn`` (no inherited torch/OpenMP state) and import only numpy and
-the engine; their C-level output (pybullet prints warnings to stdout) goes to a log file.
+the engine (``somo-data``'s console script imports nothing they would re-run:
+``stages/launcher.py``); their C-level output (pybullet prints warnings to stdout) goes to a log
+file. A caller may start them (:class:`WorkerPool`) before its own setup, so that their spawn
+overlaps it.
 """
 
 from __future__ import annotations
