@@ -64,27 +64,28 @@ A = ROOT / "artifacts"
 
 
 def _config(a, spec: str | None = None):
-    """The denoiser configuration of ``--preset`` with ``spec`` ("FIELD=VALUE,…") applied."""
+    """The denoiser configuration of ``--preset`` with ``spec`` ("FIELD=VALUE,…"; default: the
+    first ``--set``) applied."""
     from dataclasses import fields
 
     from pipeline.somo.config import DenoiserConfig
 
     kinds = {f.name: f.type for f in fields(DenoiserConfig)}
     over = {}
-    for item in filter(None, (spec or "").split(",")):
+    if spec is None:
+        spec = a.set[0] if a.set else ""
+    for item in filter(None, spec.split(",")):
         k, v = item.split("=")
         over[k] = float(v) if kinds[k] in ("float", float) else int(v)
     return preset(a.preset, **over)
 
 
-def _train(data, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0,
-           config=None):
+def _train(data, config, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0):
     cfg = TrainConfig(steps=steps, batch_size=batch, lr=lr, lr_step_size=max(1, steps // 3),
                       lr_gamma=gamma, checkpoint_every=steps, seed=seed, prior_fraction=0.5)
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
-        res = train(data, config or preset("cpu"), DiffusionConfig(), cfg,
-                    checkpoint=Path(d) / "s",
+        res = train(data, config, DiffusionConfig(), cfg, checkpoint=Path(d) / "s",
                     run_key="bench", device=torch.device("cpu"))
         print(f"  trained {steps} steps of batch {batch} in {time.perf_counter() - t:.0f} s; "
               f"last-100 loss {np.nanmean(res.history[-100:, 1]):.3f}")
@@ -117,10 +118,9 @@ def prior(a) -> None:
         if model is None:
             torch.manual_seed(0)
             from pipeline.somo.denoiser import SomoDenoiser
-            m = SomoDenoiser(_config(a, a.set[0] if a.set else None)).eval()
+            m = SomoDenoiser(_config(a)).eval()
         else:
-            m = _train(data, a.steps, a.batch, a.lr, a.lr_gamma,
-                       config=_config(a, a.set[0] if a.set else None)).eval()
+            m = _train(data, _config(a), a.steps, a.batch, a.lr, a.lr_gamma).eval()
         for eta in (1.0, 0.0):                 # the ancestral sampler (the default), DDIM
             x0 = sample_ddim(m, sched, lat, mask, None, steps=a.ddim_steps, eta=eta,
                              generator=torch.Generator().manual_seed(1))
@@ -184,8 +184,7 @@ def overfit(a) -> None:
                                   split=ObjectSplit((a.object,), ()), annotation_free=[],
                                   prior_hands=[a.hand])
     print(f"overfit: {a.hand} × {a.object}, {len(data.gt_hand)} stable grasps")
-    model = _train(data, a.steps, a.batch, a.lr, a.lr_gamma,
-                   config=_config(a, a.set[0] if a.set else None)).eval()
+    model = _train(data, _config(a), a.steps, a.batch, a.lr, a.lr_gamma).eval()
     o = data.objects[0]
     cond = ObjectCondition(a.object, condition_tokens(o.tokens[0], o.scale[0]), o.center[0],
                            float(o.scale[0]))
@@ -239,9 +238,11 @@ def speed(a) -> None:
                 p.normal_(0.0, 0.05)
         models[spec] = m
     g = torch.Generator().manual_seed(0)
-    inputs = [(torch.randn(SPEED_BATCH, L, 64, generator=g),
+    cfg = models[""].cfg                    # link_latent / object_latent: the preset's
+    inputs = [(torch.randn(SPEED_BATCH, L, cfg.link_latent, generator=g),
                torch.ones(SPEED_BATCH, L, dtype=torch.bool),
-               torch.randn(SPEED_BATCH, 64, 65, generator=g)) for L in SPEED_LINKS]
+               torch.randn(SPEED_BATCH, 64, cfg.object_latent, generator=g))
+              for L in SPEED_LINKS]
     times = {spec: [] for spec in specs}
     for _ in range(a.repeats):
         for spec, m in models.items():
