@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import pyarrow as pa
-import torch
 
+from pipeline.core.devices import torch_threads
 from pipeline.core.executors import check_executor
 from pipeline.grasps.table import pose_matrices, q_matrix
 from pipeline.physics.closing_targets import (
@@ -178,9 +178,7 @@ def _simulate(run: FilterRun, table: pa.Table, assets: PhysicsAssets, protocol: 
 
     t_sim = time.perf_counter()
     if units:
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)          # the main process shares the cores with the workers
-        try:
+        with torch_threads(1):            # the main process shares the cores with the workers
             if executor == "ray":
                 from pipeline.physics.ray_units import run_units_ray
                 run_units_ray(units, pair_assets, asdict(protocol), prepare=prepare,
@@ -190,8 +188,6 @@ def _simulate(run: FilterRun, table: pa.Table, assets: PhysicsAssets, protocol: 
                 run_units(units, pair_assets, asdict(protocol), workers=workers,
                           log_dir=parts.folder, prepare=prepare, on_row=row_done,
                           on_unit=unit_done, simulator=simulator, pool=pool)
-        finally:
-            torch.set_num_threads(threads)
     run.sim_seconds = time.perf_counter() - t_sim
 
 

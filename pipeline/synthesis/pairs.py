@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import torch
 
+from pipeline.core.devices import torch_threads
 from pipeline.core.errors import InputError
 from pipeline.core.executors import check_executor
 from pipeline.core.seeding import digest_seed
@@ -85,12 +85,8 @@ def run_pair(task: PairTask) -> PairResult:
     thread count is restored after (in the main process it decides other stages' numbers: a
     GEMM's rounding depends on its thread count, so a leaked count made a second ``evaluate``
     in the same process sample differently from the first)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         return _synthesise_pair(task)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _synthesise_pair(task: PairTask) -> PairResult:
