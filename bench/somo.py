@@ -44,6 +44,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.core.errors import InputError  # noqa: E402
 from pipeline.geometry.rotations import vec_to_pose  # noqa: E402
 from pipeline.hands.ik import IKConfig, solve_ik  # noqa: E402
 from pipeline.hands.kinematics import HandKinematics  # noqa: E402
@@ -75,9 +76,19 @@ def _config(a, spec: str | None = None):
     if spec is None:
         spec = a.set[0] if a.set else ""
     for item in filter(None, spec.split(",")):
-        k, v = item.split("=")
-        over[k] = float(v) if kinds[k] in ("float", float) else int(v)
-    return preset(a.preset, **over)
+        k, _, v = item.partition("=")
+        try:
+            if k not in kinds or not v:
+                raise ValueError(f"FIELD one of {', '.join(kinds)}")
+            over[k] = float(v) if kinds[k] in ("float", float) else int(v)
+        except ValueError as e:
+            print(f"error: --set {item!r}: expected FIELD=VALUE ({e})", file=sys.stderr)
+            raise SystemExit(2) from None
+    try:
+        return preset(a.preset, **over)
+    except InputError as e:
+        print(f"error: --preset {a.preset} --set {spec!r}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _train(data, config, steps: int, batch: int, lr: float, gamma: float = 0.8, seed: int = 0):
