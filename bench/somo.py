@@ -3,7 +3,7 @@
     python bench/somo.py prior   [--hand H] [--steps N] [--n 200] [--lr-gamma G]
     python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
                                  [--grasps F | --synthesize N]
-    python bench/somo.py speed   [--set FIELD=VALUE,… …] [--repeats 3]
+    python bench/somo.py speed   [--set FIELD=VALUE,… …] [--repeats 3] [--threads T]
 
 Every command takes ``--preset NAME`` (default ``cpu``) and ``--set FIELD=VALUE,…`` (DenoiserConfig
 fields replacing the preset's; ``speed`` takes several, one configuration each).
@@ -21,11 +21,12 @@ Run in a project whose stores are built (the default pipeline's ``dvc repro`` up
   augment library (seed 7) and filters them (dataset mode, default protocol) first, kept in
   ``.cache/bench/overfit/``.
 
-- ``speed``: guided DDIM (S = ``--ddim-steps``, CFG on) of an untrained denoiser of each
-  configuration on batches shaped like the default sample stage's (80 examples of each default
-  hand's link count, 21 / 17 / 13 / 5), ms per grasp; configurations interleaved, ``--repeats``
-  rounds, min and median (a shared VM's speed drifts, so compare within one run). IK is not
-  included (``bench/ik.py``).
+- ``speed``: the sample stage's guided DDIM (S = ``--ddim-steps``, CFG on; its batching and
+  threads, ``--threads`` = ``sample.config.threads``) of an untrained denoiser of each
+  configuration on the default data's shapes (4 hands of 21 / 17 / 13 / 5 token links × 5
+  objects × 16 grasps), ms per grasp; configurations interleaved, ``--repeats`` rounds, min and
+  median (a shared VM's speed drifts, so compare within one run). IK is not included
+  (``bench/ik.py``; the stage's ``ik_seconds``).
 
 Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
 """
@@ -80,7 +81,9 @@ def _config(a, spec: str | None = None):
         try:
             if k not in kinds or not v:
                 raise ValueError(f"FIELD one of {', '.join(kinds)}")
-            over[k] = float(v) if kinds[k] in ("float", float) else int(v)
+            kind = kinds.get(k)
+            over[k] = (float(v) if kind in ("float", float) else v if kind in ("str", str)
+                       else int(v))
         except ValueError as e:
             print(f"error: --set {item!r}: expected FIELD=VALUE ({e})", file=sys.stderr)
             raise SystemExit(2) from None
@@ -232,11 +235,17 @@ def overfit(a) -> None:
 
 
 SPEED_LINKS = (21, 17, 13, 5)       # the default hands' token links
-SPEED_BATCH = 80                    # 5 evaluation objects × 16 grasps per hand
+SPEED_OBJECTS = 5                   # the default evaluation objects
+SPEED_N = 16                        # grasps per (hand, object): sample.n
 
 
 def speed(a) -> None:
+    """The sample stage's sampling (pipeline.somo.sampler.sample_link_poses: its batching, its
+    threads) on the default data's shapes — 4 hands of SPEED_LINKS token links × 5 objects ×
+    16 grasps, 64 object tokens — with untrained weights (the time does not depend on them)."""
+    from pipeline.somo.dataset import HandTokens
     from pipeline.somo.denoiser import SomoDenoiser, count_parameters
+    from pipeline.somo.sampler import sample_link_poses
 
     specs = [""] + [s for s in a.set if s]
     sched = DDPMSchedule()
@@ -248,22 +257,27 @@ def speed(a) -> None:
             for p in m.parameters():
                 p.normal_(0.0, 0.05)
         models[spec] = m
-    g = torch.Generator().manual_seed(0)
+    g = np.random.default_rng(0)
     cfg = models[""].cfg                    # link_latent / object_latent: the preset's
-    inputs = [(torch.randn(SPEED_BATCH, L, cfg.link_latent, generator=g),
-               torch.ones(SPEED_BATCH, L, dtype=torch.bool),
-               torch.randn(SPEED_BATCH, 64, cfg.object_latent, generator=g))
-              for L in SPEED_LINKS]
+    hands = [HandTokens(f"hand{L}", tuple(f"link{i}" for i in range(L)),
+                        g.standard_normal((L, cfg.link_latent)).astype(np.float32))
+             for L in SPEED_LINKS]
+    objects = [ObjectCondition(f"object{i}", g.standard_normal((64, cfg.object_latent))
+                               .astype(np.float32), np.zeros(3), 0.05)
+               for i in range(SPEED_OBJECTS)]
+    pairs = [(h, o) for h in range(len(hands)) for o in range(len(objects))]
+    sample = SampleConfig(steps=a.ddim_steps, threads=a.threads)
     times = {spec: [] for spec in specs}
     for _ in range(a.repeats):
         for spec, m in models.items():
             t = time.perf_counter()
-            for lat, mask, tok in inputs:
-                sample_ddim(m, sched, lat, mask, tok, steps=a.ddim_steps,
-                            generator=torch.Generator().manual_seed(1))
-            times[spec].append((time.perf_counter() - t) / (SPEED_BATCH * len(inputs)) * 1e3)
-    print(f"guided DDIM, S = {a.ddim_steps}, batches of {SPEED_BATCH} × {SPEED_LINKS} links, "
-          f"{torch.get_num_threads()} threads; preset {a.preset}")
+            sample_link_poses(m, sched, hands, objects, pairs, SPEED_N, sample,
+                              torch.Generator().manual_seed(1))
+            times[spec].append((time.perf_counter() - t) / (len(pairs) * SPEED_N) * 1e3)
+    print(f"guided DDIM as the sample stage runs it: S = {a.ddim_steps}, {len(hands)} hands of "
+          f"{SPEED_LINKS} links × {SPEED_OBJECTS} objects × {SPEED_N} grasps, "
+          f"{torch.get_num_threads()} torch threads, sample threads "
+          f"{a.threads or torch.get_num_threads()}; preset {a.preset}")
     for spec in specs:
         ms = np.array(times[spec])
         print(f"  {spec or '(preset)':40s} {count_parameters(models[spec]):>9,d} parameters  "
@@ -277,6 +291,9 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[],
                     help="FIELD=VALUE,… DenoiserConfig overrides (speed: one configuration each)")
     ap.add_argument("--repeats", type=int, default=3, help="speed: rounds")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="speed: sample.config.threads (0 = torch's thread count, the stage's "
+                         "default; 1 = one batch after another on torch's threads)")
     ap.add_argument("--hand", default="gen_three_finger")
     ap.add_argument("--object", default="somo+box_4cm")
     ap.add_argument("--grasps", type=Path, default=A / "filter" / "grasps.parquet",

@@ -74,12 +74,20 @@ def test_config_round_trip_presets_and_validation():
     assert PRESETS["paper"].width == 384 and PRESETS["paper"].layers == 8
     assert PRESETS["paper"].link_latent == 64 and PRESETS["paper"].d_link == 128
     assert preset("cpu", layers=2).layers == 2
+    # a checkpoint written before ffn_activation existed was made with DiT's tanh GELU
+    old = {k: v for k, v in PRESETS["paper"].to_dict().items() if k != "ffn_activation"}
+    assert DenoiserConfig.from_dict(old).ffn_activation == "gelu_tanh"
+    gelus = [b.ffn[1].approximate for b in SomoDenoiser(preset("cpu", layers=1)).blocks] + [
+        b.ffn[1].approximate for b in SomoDenoiser(preset("cpu", layers=1,
+                                                          ffn_activation="gelu_tanh")).blocks]
+    assert gelus == ["none", "tanh"]
     d = DiffusionConfig()
     assert DiffusionConfig.from_dict(d.to_dict()) == d
     assert (d.train_steps, d.beta_start, d.beta_end) == (1000, 1e-4, 0.02)
     for bad in (lambda: preset("huge"), lambda: DenoiserConfig(width=130, heads=4),
                 lambda: DenoiserConfig(layers=0), lambda: DenoiserConfig(mlp_ratio=float("nan")),
                 lambda: DenoiserConfig.from_dict({"depth": 3}),
+                lambda: DenoiserConfig(ffn_activation="relu"),
                 lambda: DiffusionConfig(beta_start=0.1, beta_end=0.01),
                 lambda: DiffusionConfig(schedule="cosine")):
         with pytest.raises(InputError):
@@ -358,6 +366,73 @@ def test_sample_ddim_shapes_padding_and_determinism(model):
     for kw in ({"steps": 0}, {"scale": math.nan}, {"eta": 2.0}):
         with pytest.raises(InputError):
             sample_ddim(model, DDPMSchedule(), latent, mask, obj, **kw)
+
+
+def test_guided_twin_batch_shares_the_first_self_attention_exactly(model):
+    """guided_noise marks its 2B batch as twins: the first block's self-attention runs once for
+    both copies; the prediction is the general path's, to the bit."""
+    from pipeline.somo.guidance import guidance_context
+    pose, latent, mask, _, obj = inputs([5, 8, 3], seed=12)
+    B = mask.shape[0]
+    t = torch.full((B,), 417)
+    context = guidance_context(model, obj)
+    links = model.link_context(latent.repeat(2, 1, 1), mask.repeat(2, 1))
+    args = (pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2))
+    general = model(*args, context=context, links=links)
+    twin = model(*args, context=context, links=links, twin=True)
+    assert torch.equal(twin, general) and general.abs().max() > 1e-3
+    other = pose.repeat(2, 1, 1)
+    other[B, 0, 0] += 1.0                        # the halves differ: not a twin batch
+    with pytest.raises(InputError):
+        model(other, None, links.link_mask, t.repeat(2), context=context, links=links,
+              twin=True)
+    with pytest.raises(InputError):              # two steps in one batch
+        model(*args[:3], torch.cat([t, t + 1]), context=context, links=links, twin=True)
+
+
+def test_sample_ddim_threads_cut_the_batch_without_changing_the_samples(model):
+    """Every random number is drawn before the batch is cut: 1, 2 or 3 threads (one torch
+    thread each, as the test module runs) give the same samples, conditioned or not — to the
+    float rounding of matrix products with fewer rows (a part of one example)."""
+    _, latent, mask, _, obj = inputs([4, 7, 7, 2, 5], seed=13)
+    for o, eta in ((obj, 1.0), (None, 1.0), (obj, 0.0)):
+        runs = [sample_ddim(model, DDPMSchedule(), latent, mask, o, steps=5, eta=eta,
+                            generator=torch.Generator().manual_seed(14), threads=k)
+                for k in (1, 2, 3)]
+        scale = runs[0].abs().max()
+        for other in runs[1:]:
+            torch.testing.assert_close(other / scale, runs[0] / scale, atol=1e-5, rtol=0)
+        assert torch.equal(runs[0][3, 2:], torch.zeros(5, 6))
+    assert torch.get_num_threads() == 1          # the caller's count is restored
+    with pytest.raises(InputError):
+        sample_ddim(model, DDPMSchedule(), latent, mask, obj, steps=2, threads=0)
+
+
+def test_sampler_runs_batches_side_by_side_with_the_samples_of_one_after_another(model):
+    """cfg.threads = 2: the batches (one per link count) run in two threads; every batch's noise
+    is drawn first in batch order, so the poses equal those of a one-thread run, and the
+    sampling wall time is shared by every example."""
+    from pipeline.somo.config import SampleConfig
+    from pipeline.somo.dataset import HandTokens
+    from pipeline.somo.sampler import ObjectCondition, sample_link_poses
+    g = np.random.default_rng(15)
+    hands = [HandTokens(f"h{L}", tuple(f"l{i}" for i in range(L)),
+                        g.standard_normal((L, 64)).astype(np.float32)) for L in (6, 3, 6, 2)]
+    conds = [ObjectCondition(f"o{i}", g.standard_normal((8, 65)).astype(np.float32),
+                             g.standard_normal(3), 0.05 + 0.01 * i) for i in range(2)]
+    pairs = [(h, o) for h in range(4) for o in range(2)]
+    runs = []
+    for threads in (1, 2, 3):
+        cfg = SampleConfig(steps=3, batch_size=5, threads=threads)
+        runs.append(sample_link_poses(model, DDPMSchedule(), hands, conds, pairs, 3, cfg,
+                                      torch.Generator().manual_seed(16)))
+    for poses, secs in runs[1:]:
+        assert all(np.array_equal(a, b) for a, b in zip(poses, runs[0][0]))
+        assert secs.shape == (24,) and np.all(secs == secs[0]) and secs[0] > 0
+    assert [p.shape for p in runs[0][0]] == [(3, L, 6) for L in (6, 6, 3, 3, 6, 6, 2, 2)]
+    assert torch.get_num_threads() == 1
+    with pytest.raises(InputError):
+        SampleConfig(threads=-1)
 
 
 def test_sampler_batches_never_mix_link_counts():

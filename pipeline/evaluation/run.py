@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -95,8 +95,7 @@ def model_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[EvalHa
                  ik: IKConfig, seed: int) -> pa.Table:
     """``n`` sampled grasps per hand × object under ``cond`` (a grasps table with the sampling
     columns)."""
-    cfg = SampleConfig(steps=cfg.steps, eta=cfg.eta, guidance=cond.guidance,
-                       batch_size=cfg.batch_size)
+    cfg = replace(cfg, guidance=cond.guidance)
     objs = object_conditions(sets, cond.partial_view)
     pairs = [(i, j) for i in range(len(hands)) for j in range(len(objs))]
     gen = torch.Generator().manual_seed(digest_seed(seed, cond.key) & (2 ** 63 - 1))

@@ -29,6 +29,9 @@ def _from_dict(cls: type, d: dict) -> object:
     return cls(**d)
 
 
+FFN_ACTIVATIONS = ("gelu_tanh", "gelu")
+
+
 @dataclass(frozen=True)
 class DenoiserConfig:
     """Shape of :class:`pipeline.somo.denoiser.SomoDenoiser`.
@@ -40,7 +43,10 @@ class DenoiserConfig:
     encoder's C channels with the object scale s_O appended (64 + 1); width: the transformer
     width d; layers: N_layer blocks; heads: attention heads (width must divide by it);
     mlp_ratio: FFN hidden width / d; time_embed: size of the sinusoidal timestep
-    embedding fed to the timestep MLP.
+    embedding fed to the timestep MLP; ffn_activation: the FFN's nonlinearity, one of
+    :data:`FFN_ACTIVATIONS` — ``"gelu_tanh"`` (DiT's tanh approximation; a checkpoint without
+    the field was made with it) or ``"gelu"`` (the exact, erf GELU: the same curve to 1e-3, and
+    on CPU about 3× faster to evaluate — torch's tanh GELU is its slowest elementwise kernel).
     """
 
     pose_dim: int = 6
@@ -52,6 +58,7 @@ class DenoiserConfig:
     heads: int = 6
     mlp_ratio: float = 2.0
     time_embed: int = 256
+    ffn_activation: str = "gelu_tanh"
 
     def __post_init__(self) -> None:
         for name in ("pose_dim", "link_latent", "d_link", "object_latent", "width", "layers",
@@ -66,6 +73,9 @@ class DenoiserConfig:
         if self.time_embed % 2:
             raise InputError(f"DenoiserConfig.time_embed must be even (sin + cos halves), got "
                              f"{self.time_embed}", fix="set time_embed to an even integer")
+        if self.ffn_activation not in FFN_ACTIVATIONS:
+            raise InputError(f"DenoiserConfig.ffn_activation {self.ffn_activation!r} is not one "
+                             f"of {FFN_ACTIVATIONS}", fix="use gelu or gelu_tanh")
         r = self.mlp_ratio
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not math.isfinite(r) \
                 or round(r * self.width) < 1:
@@ -96,7 +106,8 @@ PRESETS: dict[str, DenoiserConfig] = {
     # links × 64 object tokens took 0.10–0.19 s on one thread of 2 busy cores (d = 128:
     # 0.27–0.45 s; two threads were several times slower there), so a few thousand steps take
     # a few minutes
-    "cpu": DenoiserConfig(width=64, layers=4, heads=4, mlp_ratio=2.0, time_embed=64),
+    "cpu": DenoiserConfig(width=64, layers=4, heads=2, mlp_ratio=2.0, time_embed=64,
+                          ffn_activation="gelu"),
 }
 
 
@@ -210,16 +221,23 @@ class TrainConfig:
 @dataclass(frozen=True)
 class SampleConfig:
     """How grasps are sampled (``sample`` in params.yaml): S DDIM ``steps`` with ``eta``,
-    classifier-free ``guidance`` scale s (Eq. 8), examples per denoiser batch."""
+    classifier-free ``guidance`` scale s (Eq. 8), examples per denoiser batch, and ``threads``:
+    on CPU each batch is cut into this many parts denoised side by side, one torch thread each
+    (:func:`pipeline.somo.guidance.sample_ddim`; 0 = torch's thread count, the cores)."""
 
     steps: int = 100
     eta: float = 1.0
     guidance: float = 1.25
     batch_size: int = 256
+    threads: int = 0
 
     def __post_init__(self) -> None:
         _positive_int("SampleConfig", "steps", self.steps)
         _positive_int("SampleConfig", "batch_size", self.batch_size)
+        t = self.threads
+        if isinstance(t, bool) or not isinstance(t, int) or t < 0:
+            raise InputError(f"SampleConfig.threads must be an integer >= 0, got {t!r}",
+                             fix="use 0 (the cores) or the number of threads")
         for name in ("eta", "guidance"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):

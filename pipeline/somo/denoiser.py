@@ -26,8 +26,11 @@ either (:meth:`SomoDenoiser.link_context`). When every example of a batch is at 
 diffusion step (sampling), the timestep embedding and every AdaLN modulation are computed once,
 for one row, and broadcast (the AdaLN shift / scale then fold into the layer norm's affine
 parameters); when the conditioned examples are the batch's last rows (the guided 2B batch), the
-cross-attention works on that slice, not on gathered / scattered rows. These are the same
-operations in another order: outputs agree with the general path to float rounding.
+cross-attention works on that slice, not on gathered / scattered rows; and when the two halves
+of a guided batch are copies of one another (``twin``: the same poses, links and step, only the
+condition differs), the first block's self-attention — the same for both — runs once, for one
+half. These are the same operations in another order: outputs agree with the general path to
+float rounding.
 
 Initialisation (DiT): linear layers Xavier-uniform with zero bias, timestep MLP N(0, 0.02²); every
 AdaLN modulation layer and the last layer of both heads are zero, so at initialisation every gate
@@ -161,23 +164,35 @@ class CrossAttention(nn.Module):
         k, v = self.kv(context).chunk(2, dim=-1)
         return k, v
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, d) queries; k, v: (B, P, d) from :meth:`keys_values` → (B, L, d)."""
-        return self.out(attend(self.q(x), k, v, self.heads))
+    def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                group: int = 1) -> torch.Tensor:
+        """x: (B, L, d) queries; k, v: (B / group, P, d) from :meth:`keys_values`, one per run
+        of ``group`` consecutive examples conditioned on the same object → (B, L, d). A run's
+        queries attend as one (group · L)-row matrix: the same products as per example, in a
+        few large matrix products instead of many small ones."""
+        q = self.q(x)
+        if group > 1:
+            B, L, d = q.shape
+            return self.out(attend(q.reshape(B // group, group * L, d), k, v,
+                                   self.heads).reshape(B, L, d))
+        return self.out(attend(q, k, v, self.heads))
 
 
 @dataclass
 class ObjectContext:
     """The object side of the cross-attention, computed once per batch of object tokens and
     reused at every denoising step (it does not depend on the step): ``rows`` (Bc,) long, the
-    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc, P, d);
+    conditioned examples of the batch; ``keys`` / ``values``: per block (Bc / group, P, d);
     ``tail``: the index of the first conditioned row when they are the batch's last Bc rows
-    (``rows`` = tail … B − 1, as in the guided 2B batch), else None."""
+    (``rows`` = tail … B − 1, as in the guided 2B batch), else None; ``group``: with a tail,
+    the conditioned rows come in runs of ``group`` consecutive examples with the same object
+    tokens (a sampler's n grasps per object), keys / values held once per run."""
 
     rows: torch.Tensor
     keys: list[torch.Tensor]
     values: list[torch.Tensor]
     tail: int | None = None
+    group: int = 1
 
 
 @dataclass
@@ -200,21 +215,36 @@ class SomoBlock(nn.Module):
         d = cfg.width
         self.self_attn = SelfAttention(d, cfg.heads)
         self.cross_attn = CrossAttention(d, cfg.heads)
-        self.ffn = nn.Sequential(nn.Linear(d, cfg.ffn_hidden), nn.GELU(approximate="tanh"),
-                                 nn.Linear(cfg.ffn_hidden, d))
+        self.ffn = nn.Sequential(
+            nn.Linear(d, cfg.ffn_hidden),
+            nn.GELU(approximate="tanh" if cfg.ffn_activation == "gelu_tanh" else "none"),
+            nn.Linear(cfg.ffn_hidden, d))
         # SiLU(c_m) → shift, scale, gate for each of the three sub-blocks (zero-initialised)
         self.modulation = nn.Linear(d, 9 * d)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor, link_mask: torch.Tensor,
                 rows: torch.Tensor, k: torch.Tensor | None, v: torch.Tensor | None,
-                tail: int | None = None) -> torch.Tensor:
+                tail: int | None = None, twin: bool = False, group: int = 1) -> torch.Tensor:
         """x: (B, L, d) link features; c: (B, d) timestep embedding c_m, or (1, d) when every
         example is at the same step; link_mask: (B, L) bool True = valid link; rows: (Bc,)
         long, the conditioned examples; k, v: (Bc, P, d) their object keys / values;
-        tail: ``rows[0]`` when the rows are the batch's last Bc (:class:`ObjectContext`). The cross-attention branch runs for those rows only: for the others
-        (unconditional) it is skipped, i.e. contributes exactly 0 → (B, L, d)."""
+        tail: ``rows[0]`` when the rows are the batch's last Bc (:class:`ObjectContext`);
+        group: with a tail, k / v are (Bc / group, P, d), one per run of ``group`` rows with one
+        object. The cross-attention branch runs for those rows only: for the others
+        (unconditional) it is skipped, i.e. contributes exactly 0.
+
+        twin: the guided batch's first block — x is (B / 2, L, d), the features both halves
+        share (B / 2 unconditional examples, then the same B / 2 conditioned: tail = B / 2,
+        c (1, d)); its self-attention runs once for the two, then the conditioned copy gets the
+        cross-attention → (B, L, d), what the full batch would give."""
         (shift1, scale1, gate1, shift2, scale2, gate2,
          shift3, scale3, gate3) = self.modulation(F.silu(c)).chunk(9, dim=-1)
+        if twin:
+            half = link_mask[:x.shape[0]]
+            x = gated(x, gate1, self.self_attn(adaln(x, shift1, scale1), half))
+            cross = gated(x, gate2, self.cross_attn(adaln(x, shift2, scale2), k, v, group))
+            x = torch.cat([x, cross])
+            return gated(x, gate3, self.ffn(adaln(x, shift3, scale3)))
         x = gated(x, gate1, self.self_attn(adaln(x, shift1, scale1), link_mask))
         if rows.numel():
             one = c.shape[0] == 1
@@ -223,7 +253,7 @@ class SomoBlock(nn.Module):
                 xs = x[s:]
                 sh, sc, g = (shift2, scale2, gate2) if one else (shift2[s:], scale2[s:],
                                                                   gate2[s:])
-                cross = gated(xs, g, self.cross_attn(adaln(xs, sh, sc), k, v))
+                cross = gated(xs, g, self.cross_attn(adaln(xs, sh, sc), k, v, group))
                 x = torch.cat([x[:s], cross]) if s else cross
             else:
                 sh, sc, g = (shift2, scale2, gate2) if one else (shift2[rows], scale2[rows],
@@ -265,6 +295,16 @@ class SomoDenoiser(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
+    @staticmethod
+    def _is_twin_batch(pose: torch.Tensor, features: torch.Tensor, link_mask: torch.Tensor,
+                       t: torch.Tensor, context: ObjectContext, one_step: bool) -> bool:
+        """Whether a (2B, …) batch is B unconditional examples, then the same B conditioned."""
+        B = pose.shape[0]
+        h = B // 2
+        return (B % 2 == 0 and h > 0 and one_step and context.tail == h
+                and torch.equal(pose[:h], pose[h:]) and torch.equal(features[:h], features[h:])
+                and torch.equal(link_mask[:h], link_mask[h:]))
+
     def object_context(self, object_tokens: torch.Tensor | None, cond: torch.Tensor
                        ) -> ObjectContext:
         """The cross-attention keys / values of the conditioned examples, per block.
@@ -291,9 +331,11 @@ class SomoDenoiser(nn.Module):
                              fix=f"append s_O to the {self.cfg.object_latent - 1} encoder "
                                  "channels")
         tail = B - len(rows) if bool(cond[B - len(rows):].all()) else None
-        context = self.object_in(object_tokens[rows] if tail is None else object_tokens[tail:])
-        kv = [block.cross_attn.keys_values(context) for block in self.blocks]     # (Bc, P, d)
-        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv], tail)
+        tokens = object_tokens[rows] if tail is None else object_tokens[tail:]
+        group = 1 if tail is None else _run_length(tokens)
+        context = self.object_in(tokens[::group])
+        kv = [block.cross_attn.keys_values(context) for block in self.blocks]  # (Bc/g, P, d)
+        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv], tail, group)
 
     def link_context(self, link_latent: torch.Tensor, link_mask: torch.Tensor) -> LinkContext:
         """The step-independent share of the robot tokens (:class:`LinkContext`).
@@ -318,7 +360,7 @@ class SomoDenoiser(nn.Module):
                 t: torch.Tensor, object_tokens: torch.Tensor | None = None,
                 cond: torch.Tensor | None = None, *,
                 context: ObjectContext | None = None,
-                links: LinkContext | None = None) -> torch.Tensor:
+                links: LinkContext | None = None, twin: bool = False) -> torch.Tensor:
         """Predict the noise added to every valid link's pose.
 
         Args:
@@ -337,6 +379,10 @@ class SomoDenoiser(nn.Module):
                 over the denoising steps (then ``object_tokens`` / ``cond`` are not needed).
             links: :meth:`link_context` of (link_latent, link_mask), computed once and reused
                 over the steps (then ``link_latent`` is not read and may be None).
+            twin: the batch is a guided 2B batch — B unconditional examples, then the same B
+                examples (pose, links, link_mask, t) conditioned (the cond rows its last B).
+                The first block's self-attention, the same for both halves, is then computed
+                once for B rows (checked: the halves must be equal; the outputs are the same).
 
         Returns:
             (B, L, 6) predicted noise [ε̂^t (3), ε̂^r (3)]; zero at padded links.
@@ -376,17 +422,39 @@ class SomoDenoiser(nn.Module):
                              f"batch ({B}, {L})", fix="compute it from this batch's link_latent")
         pose = torch.where(valid, pose, 0.0)
         w = self.robot_in.weight
-        x = links.features + F.linear(pose, w[:, :cfg.pose_dim])                 # (B, L, d)
-        if bool((t == t[0]).all()):             # one step for the whole batch: one embedding
+        one_step = bool((t == t[0]).all())      # one step for the whole batch: one embedding
+        if one_step:
             t = t[:1]
+        features = links.features
+        if twin:
+            if not self._is_twin_batch(pose, features, link_mask, t, context, one_step):
+                raise InputError("twin = True but the batch is not B unconditional examples "
+                                 "followed by the same B conditioned",
+                                 fix="build it as guidance.guided_noise does, or pass "
+                                     "twin=False")
+            pose, features = pose[:B // 2], features[:B // 2]
+        x = features + F.linear(pose, w[:, :cfg.pose_dim])                  # (B | B/2, L, d)
         c = self.time_mlp(timestep_embedding(t, cfg.time_embed).to(x.dtype))    # (B | 1, d)
         for i, block in enumerate(self.blocks):
             kv = (context.keys[i], context.values[i]) if context.rows.numel() else (None, None)
-            x = block(x, c, link_mask, context.rows, *kv, context.tail)
+            x = block(x, c, link_mask, context.rows, *kv, context.tail, twin=twin and i == 0,
+                      group=context.group)
         shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
         h = adaln(x, shift, scale)
         eps = torch.cat([self.head_translation(h), self.head_rotation(h)], dim=-1)
         return torch.where(valid, eps, 0.0)
+
+
+def _run_length(tokens: torch.Tensor) -> int:
+    """g > 1 when tokens (B, P, C) come in runs of g consecutive equal examples (B / g runs),
+    else 1."""
+    B = tokens.shape[0]
+    same = (tokens[1:] == tokens[:-1]).flatten(1).all(dim=1)           # (B − 1,)
+    g = int(same.long().cumprod(0).sum()) + 1                          # the first run's length
+    if g == 1 or B % g:
+        return 1
+    runs = tokens.view(B // g, g, *tokens.shape[1:])
+    return g if bool((runs == runs[:, :1]).all()) else 1
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -4,15 +4,20 @@
 
 The unconditional pass (object tokens zeroed, cross-attention skipped) is the morphology prior;
 the conditional pass steers towards the object; s > 1 amplifies the object-specific component.
-Both passes run as ONE forward of a 2B batch (B unconditional copies, then B conditional ones).
+Both passes run as ONE forward of a 2B batch (B unconditional copies, then B conditional ones);
+when the B examples are at one step (sampling), the first block's self-attention, the same for
+both copies, runs once (``twin``).
 """
 
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import torch
 
+from pipeline.core.devices import torch_threads
 from pipeline.core.errors import InputError
 from pipeline.somo.denoiser import LinkContext, ObjectContext, SomoDenoiser
 from pipeline.somo.schedule import DDPMSchedule, check_eta
@@ -55,7 +60,7 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
     if links is None:
         links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
     eps = model(pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2), context=context,
-                links=links)
+                links=links, twin=bool((t == t[0]).all()))
     eps_uncond, eps_cond = eps[:B], eps[B:]
     return (1 - scale) * eps_uncond + scale * eps_cond
 
@@ -68,11 +73,51 @@ def guidance_context(model: SomoDenoiser, object_tokens: torch.Tensor) -> Object
     return model.object_context(object_tokens.repeat(2, 1, 1), cond)
 
 
+@dataclass
+class DDIMNoise:
+    """Every random number of one DDIM run, drawn beforehand: ``x_T`` (B, L, 6) the initial
+    sample and ``z`` the noise of each step, (B, L, 6) or None where σ_t = 0 — in the order one
+    run would draw them (:func:`draw_noise`). ``rows(r)`` is the noise of a slice of the batch."""
+
+    x_T: torch.Tensor
+    z: list[torch.Tensor | None]
+
+    def rows(self, r: slice) -> DDIMNoise:
+        return DDIMNoise(self.x_T[r], [None if zi is None else zi[r] for zi in self.z])
+
+
+def draw_noise(schedule: DDPMSchedule, shape: tuple[int, int, int], steps: int, eta: float,
+               generator: torch.Generator | None, device: torch.device | str = "cpu",
+               dtype: torch.dtype = torch.float32) -> DDIMNoise:
+    """The noise of a DDIM run of S = ``steps`` over a (B, L, 6) batch: x_T, then z of every step
+    with σ_t > 0, from ``generator`` in that order."""
+    moves = _moves(schedule, steps)
+    check_eta(eta)
+    x = torch.randn(shape, generator=generator, device=device, dtype=dtype)
+    z = [torch.randn(shape, generator=generator, device=device, dtype=dtype)
+         if schedule.ddim_sigma(t, t_prev, eta) > 0 else None for t, t_prev in moves]
+    return DDIMNoise(x, z)
+
+
+def _moves(schedule: DDPMSchedule, steps: int) -> list[tuple[int, int]]:
+    """The DDIM updates (t, t_prev) of S = ``steps``, the last to t_prev = −1."""
+    ts = schedule.ddim_timesteps(steps).tolist()
+    return [(t, ts[i + 1] if i + 1 < len(ts) else -1) for i, t in enumerate(ts)]
+
+
+def check_threads(threads: int) -> None:
+    """Raise InputError unless ``threads`` is a positive integer."""
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise InputError(f"sampling threads must be a positive integer, got {threads!r}",
+                         fix="use 1, or the cores to use")
+
+
 @torch.no_grad()
 def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Tensor,
                 link_mask: torch.Tensor, object_tokens: torch.Tensor | None, *,
                 steps: int = 100, eta: float = 1.0, scale: float = 1.25,
-                generator: torch.Generator | None = None) -> torch.Tensor:
+                generator: torch.Generator | None = None, threads: int = 1,
+                noise: DDIMNoise | None = None) -> torch.Tensor:
     """Guided DDIM sampling of link poses from N(0, I) (the model's train/eval mode is left as
     it is).
 
@@ -84,31 +129,67 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
             (the morphology prior alone; ``scale`` is then not used).
         steps: S DDIM steps (:meth:`DDPMSchedule.ddim_timesteps`); eta: η in [0, 1];
         scale: guidance scale s; generator: for the initial noise and σ_t z (on the
-            tensors' device).
+            tensors' device), unless ``noise`` gives them.
+        threads: CPU only — the batch is cut into this many parts (contiguous rows), each
+            denoised in its own Python thread on one torch thread (a batch of these small
+            matrices gains more from that than from torch's intra-op threads). Every random
+            number is drawn beforehand in the order one batch would draw it (x_T, then each
+            step's z: :func:`draw_noise`), so the samples do not depend on the cut.
+        noise: the run's random numbers drawn already (:func:`draw_noise` of this batch).
 
     Returns:
         (B, L, 6) sampled clean poses p^(0) (normalised object-centric frame); zero at padded
         links (noise is only ever drawn at valid links).
     """
-    timesteps = schedule.ddim_timesteps(steps).tolist()
+    moves = _moves(schedule, steps)
     check_eta(eta)
     check_scale(scale)
+    check_threads(threads)
     B, L = link_mask.shape
+    dev, dtype = link_latent.device, link_latent.dtype
+    shape = (B, L, model.cfg.pose_dim)
+    if noise is None:
+        noise = draw_noise(schedule, shape, steps, eta, generator, dev, dtype)
+    elif noise.x_T.shape != shape or len(noise.z) != len(moves):
+        raise InputError(f"noise drawn for {tuple(noise.x_T.shape)} × {len(noise.z)} steps, "
+                         f"the batch is {shape} × {len(moves)}",
+                         fix="draw it with draw_noise for this batch and these steps")
+    parts = min(threads, B) if dev.type == "cpu" else 1
+    if parts == 1:
+        return _denoise(model, schedule, link_latent, link_mask, object_tokens, noise, moves,
+                        eta, scale)
+    cuts = [round(B * k / parts) for k in range(parts + 1)]
+    rows = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+
+    def part(r: slice) -> torch.Tensor:
+        with torch.no_grad():                  # grad mode is per thread
+            return _denoise(model, schedule, link_latent[r], link_mask[r],
+                            None if object_tokens is None else object_tokens[r],
+                            noise.rows(r), moves, eta, scale)
+
+    with torch_threads(1), ThreadPoolExecutor(parts) as pool:
+        return torch.cat(list(pool.map(part, rows)))
+
+
+def _denoise(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Tensor,
+             link_mask: torch.Tensor, object_tokens: torch.Tensor | None, noise: DDIMNoise,
+             moves: list[tuple[int, int]], eta: float, scale: float) -> torch.Tensor:
+    """The DDIM loop of :func:`sample_ddim` with its noise drawn beforehand → (B, L, 6)
+    p^(0)."""
+    B = link_mask.shape[0]
     valid = link_mask[..., None].to(link_latent.dtype)
-    x = torch.randn((B, L, model.cfg.pose_dim), generator=generator, device=link_latent.device,
-                    dtype=link_latent.dtype) * valid
+    x, z = noise.x_T * valid, noise.z
     if object_tokens is None:
         context, links = None, model.link_context(link_latent, link_mask)
     else:
         context = guidance_context(model, object_tokens)
         links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
-    for i, t in enumerate(timesteps):
-        t_prev = timesteps[i + 1] if i + 1 < len(timesteps) else -1
+    for (t, t_prev), zi in zip(moves, z):
         tt = torch.full((B,), t, dtype=torch.long, device=link_latent.device)
         if object_tokens is None:
             eps = model(x, None, link_mask, tt, links=links)
         else:
             eps = guided_noise(model, x, link_latent, link_mask, tt, None, scale,
                                context=context, links=links)
-        x = schedule.ddim_step(x, eps, t, t_prev, eta, generator) * valid
+        x = schedule.ddim_step(x, eps, t, t_prev, eta, noise=zi) * valid
     return x

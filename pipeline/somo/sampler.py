@@ -7,19 +7,22 @@ links: a padded link costs the denoiser as much as a real one (the default hands
 (the model itself takes mixed, padded batches; :func:`batches`) — then grouped per hand for
 inverse kinematics (:func:`pipeline.hands.ik.solve_ik`). Poses come back in the object frame:
 ``t = t̃ · s_O + c_O``, ``r = r̃ · π`` with the c_O / s_O of the point set the object tokens were
-computed from (the full cloud, or a partial view's own). Times are measured per batch and shared
-equally by its grasps (sampling and IK separately).
+computed from (the full cloud, or a partial view's own). On CPU the batches run side by side,
+one Python thread and one torch thread each (:func:`sample_link_poses`). Times: the wall time of
+all the sampling shared equally by every grasp; IK's per hand, shared by the hand's grasps.
 """
 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 import torch
 
+from pipeline.core.devices import torch_threads
 from pipeline.core.provenance import package_version
 from pipeline.geometry.rotations import vec_to_pose
 from pipeline.grasps.table import grasp_table
@@ -33,7 +36,7 @@ from pipeline.somo.dataset import (
     denormalise_poses,
 )
 from pipeline.somo.denoiser import SomoDenoiser
-from pipeline.somo.guidance import sample_ddim
+from pipeline.somo.guidance import DDIMNoise, draw_noise, sample_ddim
 from pipeline.somo.schedule import DDPMSchedule
 
 
@@ -97,46 +100,84 @@ def batches(lengths: list[int], size: int) -> list[list[int]]:
     return out
 
 
+@dataclass
+class _Batch:
+    """One denoiser batch: its examples (indices into the run's example list), inputs and
+    noise (drawn before any batch runs, in batch order)."""
+
+    examples: list[int]
+    latent: torch.Tensor
+    mask: torch.Tensor
+    tokens: torch.Tensor
+    centers: torch.Tensor
+    scales: torch.Tensor
+    noise: DDIMNoise
+
+
 def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],
                       conditions: list[ObjectCondition], pairs: list[tuple[int, int]], n: int,
                       cfg: SampleConfig, generator: torch.Generator
                       ) -> tuple[list[np.ndarray], np.ndarray]:
     """Denoise ``n`` examples per (hand index, condition index) pair.
 
+    On CPU with ``threads`` T > 1 (``cfg.threads``, 0 = torch's count) the batches run side by
+    side, T at a time, each in its own Python thread on one torch thread (longest link count
+    first); a single batch is cut into T parts instead. Every batch's noise is drawn before
+    any runs, in batch order, so the samples are those of one batch after another.
+
     Returns (per pair: (n, L_h, 6) metric link poses, object frame; (len(pairs) · n,) seconds
-    per example, the sampling time of its batch shared equally)."""
+    per example: the wall time of all the sampling shared equally)."""
     dev = next(model.parameters()).device
     examples = [(p, k) for p in range(len(pairs)) for k in range(n)]
     out = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
-    secs = np.zeros(len(examples))
     lengths = [len(hands[pairs[p][0]].link_names) for p, _ in examples]
-    for batch in batches(lengths, cfg.batch_size):
-        chunk = [examples[e] for e in batch]
-        B = len(chunk)
-        Lb = max(len(hands[pairs[p][0]].link_names) for p, _ in chunk)
-        C = hands[0].latent.shape[1]
-        lat = torch.zeros(B, Lb, C)
-        mask = torch.zeros(B, Lb, dtype=torch.bool)
-        objs, centers, scales = [], [], []
-        for i, (p, _) in enumerate(chunk):
-            h, o = pairs[p]
-            L = len(hands[h].link_names)
-            lat[i, :L] = torch.from_numpy(hands[h].latent)
-            mask[i, :L] = True
-            objs.append(conditions[o].tokens)
-            centers.append(conditions[o].center)
-            scales.append(conditions[o].scale)
-        tok = torch.from_numpy(np.stack(objs).astype(np.float32))
-        t0 = time.perf_counter()
-        x0 = sample_ddim(model, schedule, lat.to(dev), mask.to(dev), tok.to(dev),
-                         steps=cfg.steps, eta=cfg.eta, scale=cfg.guidance, generator=generator)
-        metric = denormalise_poses(x0.cpu().double(), torch.tensor(np.stack(centers)),
-                                   torch.tensor(scales, dtype=torch.float64))
-        secs[batch] = (time.perf_counter() - t0) / B
-        for i, (p, k) in enumerate(chunk):
-            L = out[p].shape[1]
-            out[p][k] = metric[i, :L].numpy()
+    t0 = time.perf_counter()
+    jobs = [_batch(hands, conditions, pairs, [examples[e] for e in batch], batch, schedule, cfg,
+                   generator, dev) for batch in batches(lengths, cfg.batch_size)]
+    threads = cfg.threads or torch.get_num_threads()
+
+    def run(job: _Batch, parts: int = 1) -> torch.Tensor:
+        x0 = sample_ddim(model, schedule, job.latent, job.mask, job.tokens, steps=cfg.steps,
+                         eta=cfg.eta, scale=cfg.guidance, threads=parts, noise=job.noise)
+        return denormalise_poses(x0.cpu().double(), job.centers, job.scales)
+
+    if dev.type != "cpu" or threads == 1 or len(jobs) == 1:
+        results = [run(job, threads if dev.type == "cpu" else 1) for job in jobs]
+    else:
+        with torch_threads(1), ThreadPoolExecutor(min(threads, len(jobs))) as pool:
+            results = list(pool.map(run, jobs))
+    for job, metric in zip(jobs, results):
+        for i, e in enumerate(job.examples):
+            p, k = examples[e]
+            out[p][k] = metric[i, :out[p].shape[1]].numpy()
+    secs = np.full(len(examples), (time.perf_counter() - t0) / max(len(examples), 1))
     return out, secs
+
+
+def _batch(hands: list[HandTokens], conditions: list[ObjectCondition],
+           pairs: list[tuple[int, int]], chunk: list[tuple[int, int]], batch: list[int],
+           schedule: DDPMSchedule, cfg: SampleConfig, generator: torch.Generator,
+           dev: torch.device) -> _Batch:
+    """The inputs of one batch — examples ``chunk`` = (pair, k) at run indices ``batch`` —
+    and its noise, drawn now."""
+    B = len(chunk)
+    Lb = max(len(hands[pairs[p][0]].link_names) for p, _ in chunk)
+    lat = torch.zeros(B, Lb, hands[0].latent.shape[1])
+    mask = torch.zeros(B, Lb, dtype=torch.bool)
+    objs, centers, scales = [], [], []
+    for i, (p, _) in enumerate(chunk):
+        h, o = pairs[p]
+        L = len(hands[h].link_names)
+        lat[i, :L] = torch.from_numpy(hands[h].latent)
+        mask[i, :L] = True
+        objs.append(conditions[o].tokens)
+        centers.append(conditions[o].center)
+        scales.append(conditions[o].scale)
+    tok = torch.from_numpy(np.stack(objs).astype(np.float32))
+    noise = draw_noise(schedule, (B, Lb, 6), cfg.steps, cfg.eta, generator, dev, lat.dtype)
+    return _Batch(batch, lat.to(dev), mask.to(dev), tok.to(dev),
+                  torch.tensor(np.stack(centers)), torch.tensor(scales, dtype=torch.float64),
+                  noise)
 
 
 def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],

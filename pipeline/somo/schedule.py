@@ -93,31 +93,43 @@ class DDPMSchedule:
                              f"{steps!r}", fix="use e.g. 100 sampling steps")
         return torch.linspace(self.num_steps - 1, 0, steps, dtype=torch.float64).round().long()
 
-    def ddim_step(self, x_t: torch.Tensor, eps: torch.Tensor, t: int, t_prev: int,
-                  eta: float = 1.0, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One DDIM update x_t → x_{t_prev} (formulas in the module docstring).
-
-        x_t: (B, …) current sample; eps: (B, …) predicted noise ε̂; t: current step in
-        [0, T); t_prev: the step to go to, in [−1, t) (−1 = clean data: ᾱ_prev = 1, σ = 0,
-        so the result is x̂_0); eta: η in [0, 1]; generator: for z (on x_t's device) →
-        (B, …) x_{t_prev}, dtype of x_t.
-        """
+    def ddim_sigma(self, t: int, t_prev: int, eta: float = 1.0) -> float:
+        """σ_t of the DDIM update t → t_prev (module docstring): 0 for η = 0 or t_prev = −1,
+        else > 0 — whether the step draws noise z."""
         check_eta(eta)
         if not (isinstance(t, int) and isinstance(t_prev, int)
                 and 0 <= t < self.num_steps and -1 <= t_prev < t):
             raise InputError(f"DDIM step {t!r} → {t_prev!r} is not a step down within "
                              f"[-1, {self.num_steps})",
                              fix="take t and t_prev from ddim_timesteps (t_prev = -1 last)")
-        if eps.shape != x_t.shape:
-            raise InputError(f"eps {tuple(eps.shape)} and x_t {tuple(x_t.shape)} differ",
-                             fix="pass the denoiser's prediction for x_t")
         ab_t = self.alphas_cumprod[t].item()
         ab_prev = 1.0 if t_prev < 0 else self.alphas_cumprod[t_prev].item()
-        sigma = eta * math.sqrt((1 - ab_prev) / (1 - ab_t)) * math.sqrt(1 - ab_t / ab_prev)
+        return eta * math.sqrt((1 - ab_prev) / (1 - ab_t)) * math.sqrt(1 - ab_t / ab_prev)
+
+    def ddim_step(self, x_t: torch.Tensor, eps: torch.Tensor, t: int, t_prev: int,
+                  eta: float = 1.0, generator: torch.Generator | None = None,
+                  noise: torch.Tensor | None = None) -> torch.Tensor:
+        """One DDIM update x_t → x_{t_prev} (formulas in the module docstring).
+
+        x_t: (B, …) current sample; eps: (B, …) predicted noise ε̂; t: current step in
+        [0, T); t_prev: the step to go to, in [−1, t) (−1 = clean data: ᾱ_prev = 1, σ = 0,
+        so the result is x̂_0); eta: η in [0, 1]; generator: for z (on x_t's device);
+        noise: (B, …) a z drawn beforehand, used instead of drawing one (when σ > 0) →
+        (B, …) x_{t_prev}, dtype of x_t.
+        """
+        sigma = self.ddim_sigma(t, t_prev, eta)
+        if eps.shape != x_t.shape or (noise is not None and noise.shape != x_t.shape):
+            raise InputError(f"eps {tuple(eps.shape)} / noise "
+                             f"{None if noise is None else tuple(noise.shape)} and x_t "
+                             f"{tuple(x_t.shape)} differ",
+                             fix="pass the denoiser's prediction for x_t (and z shaped like it)")
+        ab_t = self.alphas_cumprod[t].item()
+        ab_prev = 1.0 if t_prev < 0 else self.alphas_cumprod[t_prev].item()
         x0 = (x_t - math.sqrt(1 - ab_t) * eps) / math.sqrt(ab_t)
         out = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sigma ** 2, 0.0)) * eps
         if sigma > 0:
-            z = torch.randn(x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
+            z = noise if noise is not None else torch.randn(
+                x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
             out = out + sigma * z
         return out
 
