@@ -380,7 +380,8 @@ def test_guided_twin_batch_shares_the_first_self_attention_exactly(model):
     args = (pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2))
     general = model(*args, context=context, links=links)
     twin = model(*args, context=context, links=links, twin=True)
-    assert torch.equal(twin, general) and general.abs().max() > 1e-3
+    assert general.abs().max() > 1e-3           # (equal to the bit here; rows of another GEMM)
+    torch.testing.assert_close(twin, general, atol=1e-6, rtol=1e-6)
     other = pose.repeat(2, 1, 1)
     other[B, 0, 0] += 1.0                        # the halves differ: not a twin batch
     with pytest.raises(InputError):
@@ -388,6 +389,29 @@ def test_guided_twin_batch_shares_the_first_self_attention_exactly(model):
               twin=True)
     with pytest.raises(InputError):              # two steps in one batch
         model(*args[:3], torch.cat([t, t + 1]), context=context, links=links, twin=True)
+
+
+def test_grasps_of_one_object_share_one_cross_attention_product(model):
+    """A guided batch whose conditioned rows come in runs of one object (a sampler's n grasps
+    per object) keeps keys / values once per object and gives what per-example keys give."""
+    from pipeline.somo.denoiser import ObjectContext
+    from pipeline.somo.guidance import guidance_context
+    pose, latent, mask, t, obj = inputs([5, 8, 3, 8, 2, 6], seed=17)
+    runs = obj[::2].repeat_interleave(2, 0)              # 3 objects × 2 grasps each
+    t = torch.full((6,), 333)
+    context = guidance_context(model, runs)
+    assert context.group == 2 and context.keys[0].shape[0] == 3
+    per_example = ObjectContext(context.rows, [k.repeat_interleave(2, 0) for k in context.keys],
+                                [v.repeat_interleave(2, 0) for v in context.values],
+                                context.tail, 1)
+    grouped = guided_noise(model, pose, latent, mask, t, None, 1.25, context=context)
+    single = guided_noise(model, pose, latent, mask, t, None, 1.25, context=per_example)
+    assert single.abs().max() > 1e-3
+    torch.testing.assert_close(grouped, single, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(grouped, guided_noise(model, pose, latent, mask, t, runs, 1.25),
+                               atol=0, rtol=0)
+    assert guidance_context(model, obj).group == 1              # every row its own object
+    assert guidance_context(model, torch.cat([runs[:4], obj[4:]])).group == 1   # uneven runs
 
 
 def test_sample_ddim_threads_cut_the_batch_without_changing_the_samples(model):
