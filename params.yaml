@@ -161,7 +161,7 @@ sample:                        # grasps from the model (pipeline/somo/sampler.py
     eta: 1.0
     guidance: 1.25             # classifier-free guidance scale s (the paper's)
     batch_size: 256
-    threads: 0                 # CPU: each batch cut into this many parts, side by side (0 = cores)
+    threads: 0                 # CPU: batches denoised this many at a time, a thread each (0 = cores)
   ik: {}                       # pipeline/hands/ik.py IKConfig overrides (64 LM iterations, ...)
 
 evaluate:                      # the paper's tables on the held-out objects (pipeline/evaluation/)
