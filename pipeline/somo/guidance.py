@@ -12,8 +12,10 @@ both copies, runs once (``twin``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 
@@ -21,6 +23,9 @@ from pipeline.core.devices import torch_threads
 from pipeline.core.errors import InputError
 from pipeline.somo.denoiser import LinkContext, ObjectContext, SomoDenoiser
 from pipeline.somo.schedule import DDPMSchedule, check_eta
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 def check_scale(scale: float) -> None:
@@ -167,8 +172,17 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
                             None if object_tokens is None else object_tokens[r],
                             noise.rows(r), moves, eta, scale)
 
-    with torch_threads(1), ThreadPoolExecutor(parts) as pool:
-        return torch.cat(list(pool.map(part, rows)))
+    return torch.cat(side_by_side(part, rows, parts))
+
+
+def side_by_side(fn: Callable[[T], R], items: list[T], threads: int) -> list[R]:
+    """``fn`` over ``items`` (results in their order), ``threads`` at a time, each call in its
+    own Python thread on one torch intra-op thread (the caller's count restored after); one
+    thread or one item: a plain loop. Grad mode is per thread — ``fn`` sets its own."""
+    if threads <= 1 or len(items) <= 1:
+        return [fn(i) for i in items]
+    with torch_threads(1), ThreadPoolExecutor(min(threads, len(items))) as pool:
+        return list(pool.map(fn, items))
 
 
 def _denoise(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Tensor,

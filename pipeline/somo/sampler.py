@@ -15,14 +15,12 @@ all the sampling shared equally by every grasp; IK's per hand, shared by the han
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 import torch
 
-from pipeline.core.devices import torch_threads
 from pipeline.core.provenance import package_version
 from pipeline.geometry.rotations import vec_to_pose
 from pipeline.grasps.table import grasp_table
@@ -36,7 +34,7 @@ from pipeline.somo.dataset import (
     denormalise_poses,
 )
 from pipeline.somo.denoiser import SomoDenoiser
-from pipeline.somo.guidance import DDIMNoise, draw_noise, sample_ddim
+from pipeline.somo.guidance import DDIMNoise, draw_noise, sample_ddim, side_by_side
 from pipeline.somo.schedule import DDPMSchedule
 
 
@@ -132,20 +130,17 @@ def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[H
     out = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
     lengths = [len(hands[pairs[p][0]].link_names) for p, _ in examples]
     t0 = time.perf_counter()
-    jobs = [_batch(hands, conditions, pairs, [examples[e] for e in batch], batch, schedule, cfg,
-                   generator, dev) for batch in batches(lengths, cfg.batch_size)]
-    threads = cfg.threads or torch.get_num_threads()
+    jobs = [_batch(hands, conditions, pairs, examples, batch, model.cfg.pose_dim, schedule,
+                   cfg, generator, dev) for batch in batches(lengths, cfg.batch_size)]
+    threads = (cfg.threads or torch.get_num_threads()) if dev.type == "cpu" else 1
 
     def run(job: _Batch, parts: int = 1) -> torch.Tensor:
         x0 = sample_ddim(model, schedule, job.latent, job.mask, job.tokens, steps=cfg.steps,
                          eta=cfg.eta, scale=cfg.guidance, threads=parts, noise=job.noise)
         return denormalise_poses(x0.cpu().double(), job.centers, job.scales)
 
-    if dev.type != "cpu" or threads == 1 or len(jobs) == 1:
-        results = [run(job, threads if dev.type == "cpu" else 1) for job in jobs]
-    else:
-        with torch_threads(1), ThreadPoolExecutor(min(threads, len(jobs))) as pool:
-            results = list(pool.map(run, jobs))
+    results = ([run(jobs[0], threads)] if len(jobs) == 1     # a lone batch: cut into parts
+               else side_by_side(run, jobs, threads))
     for job, metric in zip(jobs, results):
         for i, e in enumerate(job.examples):
             p, k = examples[e]
@@ -155,11 +150,12 @@ def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[H
 
 
 def _batch(hands: list[HandTokens], conditions: list[ObjectCondition],
-           pairs: list[tuple[int, int]], chunk: list[tuple[int, int]], batch: list[int],
-           schedule: DDPMSchedule, cfg: SampleConfig, generator: torch.Generator,
-           dev: torch.device) -> _Batch:
-    """The inputs of one batch — examples ``chunk`` = (pair, k) at run indices ``batch`` —
-    and its noise, drawn now."""
+           pairs: list[tuple[int, int]], examples: list[tuple[int, int]], batch: list[int],
+           pose_dim: int, schedule: DDPMSchedule, cfg: SampleConfig,
+           generator: torch.Generator, dev: torch.device) -> _Batch:
+    """The inputs of one batch — the run's ``examples`` (pair, k) at indices ``batch`` — and its
+    noise, (B, L, pose_dim) per step, drawn now."""
+    chunk = [examples[e] for e in batch]
     B = len(chunk)
     Lb = max(len(hands[pairs[p][0]].link_names) for p, _ in chunk)
     lat = torch.zeros(B, Lb, hands[0].latent.shape[1])
@@ -174,7 +170,8 @@ def _batch(hands: list[HandTokens], conditions: list[ObjectCondition],
         centers.append(conditions[o].center)
         scales.append(conditions[o].scale)
     tok = torch.from_numpy(np.stack(objs).astype(np.float32))
-    noise = draw_noise(schedule, (B, Lb, 6), cfg.steps, cfg.eta, generator, dev, lat.dtype)
+    noise = draw_noise(schedule, (B, Lb, pose_dim), cfg.steps, cfg.eta, generator, dev,
+                       lat.dtype)
     return _Batch(batch, lat.to(dev), mask.to(dev), tok.to(dev),
                   torch.tensor(np.stack(centers)), torch.tensor(scales, dtype=torch.float64),
                   noise)
