@@ -142,7 +142,7 @@ def test_adaln_zero_blocks_are_identity_at_initialisation():
         assert all(not g.any() for g in gates)
         rows = torch.tensor([0])                               # example 0 conditioned
         k, v = block.cross_attn.keys_values(context[rows])
-        assert torch.equal(block(x, c, mask, rows, k, v), x)
+        assert torch.equal(block(x, block.modulations(c), mask, rows, k, v), x)
     assert torch.equal(model(pose, latent, mask, t, obj), torch.zeros(B, L, 6))
 
 
@@ -368,27 +368,33 @@ def test_sample_ddim_shapes_padding_and_determinism(model):
             sample_ddim(model, DDPMSchedule(), latent, mask, obj, **kw)
 
 
-def test_guided_twin_batch_shares_the_first_self_attention_exactly(model):
-    """guided_noise marks its 2B batch as twins: the first block's self-attention runs once for
-    both copies; the prediction is the general path's, to the bit."""
+def test_sampler_forward_is_the_general_forward(model):
+    """predict — the sampler's forward: one step for the batch, its modulations computed for
+    the whole run, the guided 2B batch as twins (the first block's self-attention once for
+    both copies) — gives what forward gives for the 2B rows, padded or not; its inputs must
+    match."""
     from pipeline.somo.guidance import guidance_context
-    pose, latent, mask, _, obj = inputs([5, 8, 3], seed=12)
-    B = mask.shape[0]
-    t = torch.full((B,), 417)
-    context = guidance_context(model, obj)
-    links = model.link_context(latent.repeat(2, 1, 1), mask.repeat(2, 1))
-    args = (pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2))
-    general = model(*args, context=context, links=links)
-    twin = model(*args, context=context, links=links, twin=True)
-    assert general.abs().max() > 1e-3           # (equal to the bit here; rows of another GEMM)
-    torch.testing.assert_close(twin, general, atol=1e-5, rtol=1e-5)
-    other = pose.repeat(2, 1, 1)
-    other[B, 0, 0] += 1.0                        # the halves differ: not a twin batch
-    with pytest.raises(InputError):
-        model(other, None, links.link_mask, t.repeat(2), context=context, links=links,
-              twin=True)
-    with pytest.raises(InputError):              # two steps in one batch
-        model(*args[:3], torch.cat([t, t + 1]), context=context, links=links, twin=True)
+    for lengths in ([5, 8, 3], [6, 6]):                     # padded, then no padding
+        pose, latent, mask, _, obj = inputs(lengths, seed=12)
+        B = mask.shape[0]
+        t = torch.full((B,), 417)
+        context = guidance_context(model, obj)
+        links = model.link_context(latent, mask)
+        assert links.padded == (len(set(lengths)) > 1)
+        steps = model.step_conditioning([999, 417, 0])
+        twice = model.link_context(latent.repeat(2, 1, 1), mask.repeat(2, 1))
+        general = model(pose.repeat(2, 1, 1), None, twice.link_mask, t.repeat(2),
+                        context=context, links=twice)
+        assert general[:B].abs().max() > 1e-3 and (general[:B] - general[B:]).abs().max() > 1e-3
+        fast = model.predict(pose, links, steps[1], context)
+        torch.testing.assert_close(fast, general, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(model.predict(pose, links, steps[1]),
+                                   model(pose, latent, mask, t), atol=1e-5, rtol=1e-5)
+        assert not fast[0, lengths[0]:].any()                 # padded links (if any)
+    with pytest.raises(InputError):                          # pose of another batch
+        model.predict(pose[:1], links, steps[0], context)
+    with pytest.raises(InputError):                          # not the guided 2B context
+        model.predict(pose, links, steps[0], model.object_context(obj, torch.ones(B).bool()))
 
 
 def test_grasps_of_one_object_share_one_cross_attention_product(model):

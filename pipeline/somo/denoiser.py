@@ -69,19 +69,60 @@ def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch
 LN_EPS = 1e-6
 
 
-def adaln(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """LayerNorm without affine parameters (ε = 1e-6), then AdaLN: x (B, N, d); shift / scale
-    (B, d), or (1, d) — one modulation for the whole batch, folded into the layer norm's own
-    affine step (one pass over x instead of three) → (B, N, d)."""
-    d = x.shape[-1]
-    if shift.shape[0] == 1:
-        return F.layer_norm(x, (d,), 1 + scale[0], shift[0], LN_EPS)
-    return modulate(F.layer_norm(x, (d,), None, None, LN_EPS), shift, scale)
+@dataclass(frozen=True)
+class AdaLN:
+    """One sub-block's AdaLN-Zero modulation (shift, scale, gate from c_m), ready to apply to
+    features x (B, N, d).
+
+    Per example (``folded`` False): ``shift`` / ``scale`` (B, d), ``gate`` (B, 1, d). One
+    modulation for the whole batch (every example at one step; ``folded`` True): ``scale``
+    holds 1 + scale and, with ``shift``, (d,) — the layer norm's own affine parameters (one
+    pass over x instead of three); ``gate`` (1, 1, d). ``gate`` is None for the output layer
+    (no residual)."""
+
+    shift: torch.Tensor
+    scale: torch.Tensor
+    gate: torch.Tensor | None
+    folded: bool
+
+    @classmethod
+    def of(cls, shift: torch.Tensor, scale: torch.Tensor,
+           gate: torch.Tensor | None = None) -> AdaLN:
+        """From shift / scale / gate (B, d), or (1, d) for one modulation of the batch."""
+        g = None if gate is None else gate[:, None]
+        if shift.shape[0] == 1:
+            return cls(shift[0], 1 + scale[0], g, True)
+        return cls(shift, scale, g, False)
+
+    def norm(self, x: torch.Tensor) -> torch.Tensor:
+        """LayerNorm without affine parameters (ε = 1e-6), then x·(1 + scale) + shift:
+        (B, N, d) → (B, N, d)."""
+        d = x.shape[-1]
+        if self.folded:
+            return F.layer_norm(x, (d,), self.scale, self.shift, LN_EPS)
+        return modulate(F.layer_norm(x, (d,), None, None, LN_EPS), self.shift, self.scale)
+
+    def residual(self, x: torch.Tensor, branch: torch.Tensor) -> torch.Tensor:
+        """The gated residual x + gate ⊙ branch: x, branch (B, N, d)."""
+        return torch.addcmul(x, self.gate, branch)
+
+    def rows(self, r: slice | torch.Tensor) -> AdaLN:
+        """The modulation of some rows of the batch (itself when folded)."""
+        if self.folded:
+            return self
+        return AdaLN(self.shift[r], self.scale[r], None if self.gate is None else self.gate[r],
+                     False)
 
 
-def gated(x: torch.Tensor, gate: torch.Tensor, branch: torch.Tensor) -> torch.Tensor:
-    """The gated residual x + gate ⊙ branch: x, branch (B, N, d); gate (B, d) or (1, d)."""
-    return torch.addcmul(x, gate[:, None], branch)
+@dataclass(frozen=True)
+class StepConditioning:
+    """Everything the diffusion step decides, per layer: ``blocks`` the (self-attention,
+    cross-attention, FFN) modulations of every block, ``out`` the output layer's. Built by
+    :meth:`SomoDenoiser.conditioning` (per example, or folded for one step) and, once per
+    sampling run for all its steps, by :meth:`SomoDenoiser.step_conditioning`."""
+
+    blocks: list[tuple[AdaLN, AdaLN, AdaLN]]
+    out: AdaLN
 
 
 class Mlp(nn.Module):
@@ -98,7 +139,9 @@ class Mlp(nn.Module):
 
 
 def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
-           key_mask: torch.Tensor | None = None) -> torch.Tensor:
+           key_mask: torch.Tensor | None = None, *,
+           kv_heads: tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]] | None = None
+           ) -> torch.Tensor:
     """Multi-head softmax(q kᵀ / √d_h) v. q: (B, N, d); k, v: (B, M, d), head h being channels
     h·d_h … (h + 1)·d_h − 1 (d_h = d / heads) of each; key_mask: (B, M) bool, True = may be
     attended to → (B, N, d), the heads side by side.
@@ -108,7 +151,11 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
     row stride as it is), with the mask as an additive −∞ bias: no head-major copies of q, k, v
     or of the output, which made about a fifth of the sampling time (measured, 512 × 4 heads ×
     22 links: 6–8 vs 7–11 ms on 2 threads, 11 vs 15–28 ms on one; the same numbers to the
-    last bit). The fused kernel is faster with its backward pass (43 vs 57 ms)."""
+    last bit). The fused kernel is faster with its backward pass (43 vs 57 ms).
+
+    kv_heads: (without autograd) the keys already split per head and transposed, (B, d_h, M)
+    each, and the values per head (B, M, d_h) — :func:`split_heads` of k, v, made once when
+    they serve many calls (an object's, over the denoising steps)."""
     B, N, d = q.shape
     dh = d // heads
     if torch.is_grad_enabled():
@@ -117,19 +164,26 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
         mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(split(q), split(k), split(v), attn_mask=mask)
         return out.transpose(1, 2).reshape(B, N, d)
+    kt, vs = split_heads(k, v, heads) if kv_heads is None else kv_heads
     if key_mask is None:
-        bias = q.new_zeros(1, 1, 1).expand(B, N, k.shape[1])
-        beta = 0.0
+        bias, beta = _ZERO, 0.0
     else:
-        bias = q.new_zeros(B, 1, k.shape[1]).masked_fill(~key_mask[:, None], float("-inf"))
+        bias = q.new_zeros(B, 1, key_mask.shape[1]).masked_fill(~key_mask[:, None],
+                                                                 float("-inf"))
         beta = 1.0
-    outs = []
-    for h in range(heads):
-        c = slice(h * dh, (h + 1) * dh)
-        s = torch.baddbmm(bias, q[..., c], k[..., c].transpose(1, 2), beta=beta,
-                          alpha=dh ** -0.5)
-        outs.append(torch.bmm(s.softmax(-1), v[..., c]))
+    outs = [torch.bmm(torch.baddbmm(bias, qh, kh, beta=beta, alpha=dh ** -0.5).softmax(-1), vh)
+            for qh, kh, vh in zip(q.split(dh, -1), kt, vs)]
     return torch.cat(outs, dim=-1)
+
+
+_ZERO = torch.zeros(())         # the ignored bias of an unmasked baddbmm (beta = 0)
+
+
+def split_heads(k: torch.Tensor, v: torch.Tensor, heads: int
+                ) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+    """k, v: (B, M, d) → per head, kᵀ (B, d_h, M) and v (B, M, d_h) (strided views)."""
+    dh = k.shape[-1] // heads
+    return k.transpose(1, 2).split(dh, 1), v.split(dh, -1)
 
 
 class SelfAttention(nn.Module):
@@ -141,9 +195,10 @@ class SelfAttention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
-        """x: (B, L, d); key_mask: (B, L) bool, True = a valid link that may be attended to →
-        (B, L, d). Padded keys get zero weight, so they cannot influence any query."""
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
+        """x: (B, L, d); key_mask: (B, L) bool, True = a valid link that may be attended to, or
+        None when every link is valid → (B, L, d). Padded keys get zero weight, so they cannot
+        influence any query."""
         q, k, v = self.qkv(x).chunk(3, dim=-1)
         return self.out(attend(q, k, v, self.heads, key_mask))
 
@@ -165,17 +220,18 @@ class CrossAttention(nn.Module):
         return k, v
 
     def forward(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-                group: int = 1) -> torch.Tensor:
+                group: int = 1, kv_heads: tuple | None = None) -> torch.Tensor:
         """x: (B, L, d) queries; k, v: (B / group, P, d) from :meth:`keys_values`, one per run
-        of ``group`` consecutive examples conditioned on the same object → (B, L, d). A run's
-        queries attend as one (group · L)-row matrix: the same products as per example, in a
-        few large matrix products instead of many small ones."""
+        of ``group`` consecutive examples conditioned on the same object (``kv_heads``: them
+        split per head, :func:`split_heads`) → (B, L, d). A run's queries attend as one
+        (group · L)-row matrix: the same products as per example, in a few large matrix
+        products instead of many small ones."""
         q = self.q(x)
         if group > 1:
             B, L, d = q.shape
-            return self.out(attend(q.reshape(B // group, group * L, d), k, v,
-                                   self.heads).reshape(B, L, d))
-        return self.out(attend(q, k, v, self.heads))
+            return self.out(attend(q.reshape(B // group, group * L, d), k, v, self.heads,
+                                   kv_heads=kv_heads).reshape(B, L, d))
+        return self.out(attend(q, k, v, self.heads, kv_heads=kv_heads))
 
 
 @dataclass
@@ -186,13 +242,23 @@ class ObjectContext:
     ``tail``: the index of the first conditioned row when they are the batch's last Bc rows
     (``rows`` = tail … B − 1, as in the guided 2B batch), else None; ``group``: with a tail,
     the conditioned rows come in runs of ``group`` consecutive examples with the same object
-    tokens (a sampler's n grasps per object), keys / values held once per run."""
+    tokens (a sampler's n grasps per object), keys / values held once per run; ``heads``: per
+    block, the keys and values split per head (:func:`split_heads`), or None to split them at
+    every call."""
 
     rows: torch.Tensor
     keys: list[torch.Tensor]
     values: list[torch.Tensor]
     tail: int | None = None
     group: int = 1
+    heads: list[tuple] | None = None
+
+    def block(self, i: int) -> tuple[torch.Tensor | None, torch.Tensor | None, tuple | None]:
+        """Block i's keys, values and their heads (None, None, None without conditioned
+        rows)."""
+        if not self.rows.numel():
+            return None, None, None
+        return self.keys[i], self.values[i], None if self.heads is None else self.heads[i]
 
 
 @dataclass
@@ -200,10 +266,12 @@ class LinkContext:
     """The robot side that does not depend on the diffusion step, computed once per batch of
     link latents: ``features`` (B, L, d) = the link-embedding share of the robot-token
     projection, W_φ · φ_link(e_l) + b (zero latent at padded links); ``link_mask`` (B, L) bool
-    the mask it was computed with."""
+    the mask it was computed with; ``padded``: whether any link is padding (else the masks are
+    skipped: a sampler's batches hold one link count)."""
 
     features: torch.Tensor
     link_mask: torch.Tensor
+    padded: bool = True
 
 
 class SomoBlock(nn.Module):
@@ -222,45 +290,45 @@ class SomoBlock(nn.Module):
         # SiLU(c_m) → shift, scale, gate for each of the three sub-blocks (zero-initialised)
         self.modulation = nn.Linear(d, 9 * d)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor, link_mask: torch.Tensor,
-                rows: torch.Tensor, k: torch.Tensor | None, v: torch.Tensor | None,
-                tail: int | None = None, twin: bool = False, group: int = 1) -> torch.Tensor:
-        """x: (B, L, d) link features; c: (B, d) timestep embedding c_m, or (1, d) when every
-        example is at the same step; link_mask: (B, L) bool True = valid link; rows: (Bc,)
-        long, the conditioned examples; k, v: (Bc, P, d) their object keys / values;
-        tail: ``rows[0]`` when the rows are the batch's last Bc (:class:`ObjectContext`);
-        group: with a tail, k / v are (Bc / group, P, d), one per run of ``group`` rows with one
-        object. The cross-attention branch runs for those rows only: for the others
-        (unconditional) it is skipped, i.e. contributes exactly 0.
+    def modulations(self, c: torch.Tensor) -> tuple[AdaLN, AdaLN, AdaLN]:
+        """c: (B, d) timestep embeddings c_m, or (1, d) for the whole batch → the
+        self-attention, cross-attention and FFN modulations."""
+        m = self.modulation(F.silu(c)).chunk(9, dim=-1)
+        return AdaLN.of(*m[0:3]), AdaLN.of(*m[3:6]), AdaLN.of(*m[6:9])
+
+    def forward(self, x: torch.Tensor, mod: tuple[AdaLN, AdaLN, AdaLN],
+                key_mask: torch.Tensor | None, rows: torch.Tensor, k: torch.Tensor | None,
+                v: torch.Tensor | None, tail: int | None = None, twin: bool = False,
+                group: int = 1, kv_heads: tuple | None = None) -> torch.Tensor:
+        """x: (B, L, d) link features; mod: :meth:`modulations` (per example, or folded for
+        the batch); key_mask: (B, L) bool True = valid link, or None when no link is padding;
+        rows: (Bc,) long, the conditioned examples; k, v: (Bc, P, d) their object keys /
+        values; tail: ``rows[0]`` when the rows are the batch's last Bc
+        (:class:`ObjectContext`); group: with a tail, k / v are (Bc / group, P, d), one per
+        run of ``group`` rows with one object (``kv_heads``: them split per head). The
+        cross-attention branch runs for those rows only: for the others (unconditional) it is
+        skipped, i.e. contributes exactly 0.
 
         twin: the guided batch's first block — x is (B / 2, L, d), the features both halves
         share (B / 2 unconditional examples, then the same B / 2 conditioned: tail = B / 2,
-        c (1, d)); its self-attention runs once for the two, then the conditioned copy gets the
-        cross-attention → (B, L, d), what the full batch would give."""
-        (shift1, scale1, gate1, shift2, scale2, gate2,
-         shift3, scale3, gate3) = self.modulation(F.silu(c)).chunk(9, dim=-1)
+        folded modulations); key_mask is then that of the B / 2; its self-attention runs once
+        for the two, then the conditioned copy gets the cross-attention → (B, L, d), what the
+        full batch would give."""
+        m1, m2, m3 = mod
+        x = m1.residual(x, self.self_attn(m1.norm(x), key_mask))
         if twin:
-            half = link_mask[:x.shape[0]]
-            x = gated(x, gate1, self.self_attn(adaln(x, shift1, scale1), half))
-            cross = gated(x, gate2, self.cross_attn(adaln(x, shift2, scale2), k, v, group))
+            cross = m2.residual(x, self.cross_attn(m2.norm(x), k, v, group, kv_heads))
             x = torch.cat([x, cross])
-            return gated(x, gate3, self.ffn(adaln(x, shift3, scale3)))
-        x = gated(x, gate1, self.self_attn(adaln(x, shift1, scale1), link_mask))
-        if rows.numel():
-            one = c.shape[0] == 1
+        elif rows.numel():
             if tail is not None:
-                s = tail
-                xs = x[s:]
-                sh, sc, g = (shift2, scale2, gate2) if one else (shift2[s:], scale2[s:],
-                                                                  gate2[s:])
-                cross = gated(xs, g, self.cross_attn(adaln(xs, sh, sc), k, v, group))
-                x = torch.cat([x[:s], cross]) if s else cross
+                xs, m = x[tail:], m2.rows(slice(tail, None))
+                cross = m.residual(xs, self.cross_attn(m.norm(xs), k, v, group, kv_heads))
+                x = torch.cat([x[:tail], cross]) if tail else cross
             else:
-                sh, sc, g = (shift2, scale2, gate2) if one else (shift2[rows], scale2[rows],
-                                                                  gate2[rows])
-                cross = g[:, None] * self.cross_attn(adaln(x[rows], sh, sc), k, v)
-                x = x.index_add(0, rows, cross)
-        return gated(x, gate3, self.ffn(adaln(x, shift3, scale3)))
+                m = m2.rows(rows)
+                x = x.index_add(0, rows, m.gate * self.cross_attn(m.norm(x[rows]), k, v,
+                                                                  kv_heads=kv_heads))
+        return m3.residual(x, self.ffn(m3.norm(x)))
 
 
 class SomoDenoiser(nn.Module):
@@ -295,16 +363,6 @@ class SomoDenoiser(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    @staticmethod
-    def _is_twin_batch(pose: torch.Tensor, features: torch.Tensor, link_mask: torch.Tensor,
-                       t: torch.Tensor, context: ObjectContext, one_step: bool) -> bool:
-        """Whether a (2B, …) batch is B unconditional examples, then the same B conditioned."""
-        B = pose.shape[0]
-        h = B // 2
-        return (B % 2 == 0 and h > 0 and one_step and context.tail == h
-                and torch.equal(pose[:h], pose[h:]) and torch.equal(features[:h], features[h:])
-                and torch.equal(link_mask[:h], link_mask[h:]))
-
     def object_context(self, object_tokens: torch.Tensor | None, cond: torch.Tensor
                        ) -> ObjectContext:
         """The cross-attention keys / values of the conditioned examples, per block.
@@ -335,7 +393,8 @@ class SomoDenoiser(nn.Module):
         group = 1 if tail is None else _run_length(tokens)
         context = self.object_in(tokens[::group])
         kv = [block.cross_attn.keys_values(context) for block in self.blocks]  # (Bc/g, P, d)
-        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv], tail, group)
+        heads = [split_heads(k, v, self.cfg.heads) for k, v in kv]
+        return ObjectContext(rows, [k for k, _ in kv], [v for _, v in kv], tail, group, heads)
 
     def link_context(self, link_latent: torch.Tensor, link_mask: torch.Tensor) -> LinkContext:
         """The step-independent share of the robot tokens (:class:`LinkContext`).
@@ -353,14 +412,71 @@ class SomoDenoiser(nn.Module):
         latent = torch.where(link_mask[..., None], link_latent, 0.0)
         w = self.robot_in.weight                                # (d, pose_dim + d_link)
         features = F.linear(self.link_mlp(latent), w[:, cfg.pose_dim:], self.robot_in.bias)
-        return LinkContext(features, link_mask)
+        return LinkContext(features, link_mask, not bool(link_mask.all()))
+
+    def conditioning(self, t: torch.Tensor) -> StepConditioning:
+        """t: (B,) long diffusion steps → the modulations of every layer: folded (one row for
+        the batch) when every example is at the same step, else per example."""
+        if bool((t == t[0]).all()):
+            t = t[:1]
+        c = self.time_mlp(timestep_embedding(t, self.cfg.time_embed).to(
+            self.robot_in.weight.dtype))                                        # (B | 1, d)
+        shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
+        return StepConditioning([b.modulations(c) for b in self.blocks], AdaLN.of(shift, scale))
+
+    def step_conditioning(self, steps: list[int]) -> list[StepConditioning]:
+        """The folded modulations of a sampling run's diffusion steps, computed together (one
+        (S, d) pass through the timestep MLP and each modulation layer instead of S one-row
+        passes) → one :class:`StepConditioning` per step, in order."""
+        dev = self.robot_in.weight.device
+        t = torch.tensor(steps, dtype=torch.long, device=dev)
+        c = self.time_mlp(timestep_embedding(t, self.cfg.time_embed).to(
+            self.robot_in.weight.dtype))                                        # (S, d)
+        S = len(steps)
+
+        def folded(shift: torch.Tensor, scale: torch.Tensor,
+                   gate: torch.Tensor | None = None) -> list[AdaLN]:
+            # (S, d) each → S folded modulations; unbind makes the S views in one call
+            sh, sc = shift.unbind(0), (1 + scale).unbind(0)
+            g = [None] * S if gate is None else gate[:, None, None].unbind(0)
+            return [AdaLN(sh[i], sc[i], g[i], True) for i in range(S)]
+
+        blocks = []
+        for b in self.blocks:
+            m = b.modulation(F.silu(c)).chunk(9, dim=-1)
+            blocks.append(list(zip(folded(*m[0:3]), folded(*m[3:6]), folded(*m[6:9]))))
+        out = folded(*self.modulation_out(F.silu(c)).chunk(2, dim=-1))
+        return [StepConditioning([blk[i] for blk in blocks], out[i]) for i in range(S)]
+
+    def _validate(self, pose: torch.Tensor, links_ok: bool, link_mask: torch.Tensor,
+                  t: torch.Tensor | None) -> None:
+        cfg = self.cfg
+        B, L = link_mask.shape
+        if pose.shape != (B, L, cfg.pose_dim) or not links_ok or (
+                t is not None and t.shape != (B,)):
+            raise InputError(f"denoiser inputs disagree: pose {tuple(pose.shape)}, "
+                             f"link_mask {tuple(link_mask.shape)}"
+                             + ("" if t is None else f", t {tuple(t.shape)}"),
+                             fix=f"pass pose (B, L, {cfg.pose_dim}), link_latent "
+                                 f"(B, L, {cfg.link_latent}), link_mask (B, L), t (B,)")
+        if link_mask.dtype != torch.bool:
+            raise InputError(f"link_mask must be bool, got {link_mask.dtype}",
+                             fix="pass link_mask as a bool tensor (True = valid link)")
+        if not bool(link_mask.any(dim=1).all()):
+            raise InputError("an example of the batch has no valid link",
+                             fix="give every example at least one link (link_mask True)")
+
+    def _heads(self, x: torch.Tensor, out: AdaLN) -> torch.Tensor:
+        """x: (B, L, d) final features → (B, L, 6) [ε̂^t, ε̂^r]."""
+        h = out.norm(x)
+        return torch.cat([self.head_translation(h), self.head_rotation(h)], dim=-1)
 
     def forward(self, pose: torch.Tensor, link_latent: torch.Tensor | None,
                 link_mask: torch.Tensor,
                 t: torch.Tensor, object_tokens: torch.Tensor | None = None,
                 cond: torch.Tensor | None = None, *,
                 context: ObjectContext | None = None,
-                links: LinkContext | None = None, twin: bool = False) -> torch.Tensor:
+                links: LinkContext | None = None) -> torch.Tensor:
         """Predict the noise added to every valid link's pose.
 
         Args:
@@ -379,10 +495,6 @@ class SomoDenoiser(nn.Module):
                 over the denoising steps (then ``object_tokens`` / ``cond`` are not needed).
             links: :meth:`link_context` of (link_latent, link_mask), computed once and reused
                 over the steps (then ``link_latent`` is not read and may be None).
-            twin: the batch is a guided 2B batch — B unconditional examples, then the same B
-                examples (pose, links, link_mask, t) conditioned (the cond rows its last B).
-                The first block's self-attention, the same for both halves, is then computed
-                once for B rows (checked: the halves must be equal; the outputs are the same).
 
         Returns:
             (B, L, 6) predicted noise [ε̂^t (3), ε̂^r (3)]; zero at padded links.
@@ -391,19 +503,7 @@ class SomoDenoiser(nn.Module):
         B, L = link_mask.shape
         latent_ok = links is not None or (link_latent is not None and
                                           link_latent.shape == (B, L, cfg.link_latent))
-        if pose.shape != (B, L, cfg.pose_dim) or not latent_ok or t.shape != (B,):
-            raise InputError(f"denoiser inputs disagree: pose {tuple(pose.shape)}, link_latent "
-                             f"{None if link_latent is None else tuple(link_latent.shape)}, "
-                             f"link_mask {tuple(link_mask.shape)}, "
-                             f"t {tuple(t.shape)}",
-                             fix=f"pass pose (B, L, {cfg.pose_dim}), link_latent "
-                                 f"(B, L, {cfg.link_latent}), link_mask (B, L), t (B,)")
-        if link_mask.dtype != torch.bool:
-            raise InputError(f"link_mask must be bool, got {link_mask.dtype}",
-                             fix="pass link_mask as a bool tensor (True = valid link)")
-        if not bool(link_mask.any(dim=1).all()):
-            raise InputError("an example of the batch has no valid link",
-                             fix="give every example at least one link (link_mask True)")
+        self._validate(pose, latent_ok, link_mask, t)
         if context is None:
             if cond is None:
                 cond = torch.full((B,), object_tokens is not None, dtype=torch.bool,
@@ -412,37 +512,68 @@ class SomoDenoiser(nn.Module):
                 raise InputError(f"cond must be a (B,) = ({B},) bool tensor, got "
                                  f"{tuple(cond.shape)}", fix="pass one flag per example")
             context = self.object_context(object_tokens, cond)
-
-        valid = link_mask[..., None]
         if links is None:
             links = self.link_context(link_latent, link_mask)
         elif links.features.shape != (B, L, cfg.width) or (
                 links.link_mask is not link_mask and not torch.equal(links.link_mask, link_mask)):
             raise InputError(f"link context {tuple(links.features.shape)} does not match the "
                              f"batch ({B}, {L})", fix="compute it from this batch's link_latent")
+        valid = link_mask[..., None]
         pose = torch.where(valid, pose, 0.0)
-        w = self.robot_in.weight
-        one_step = bool((t == t[0]).all())      # one step for the whole batch: one embedding
-        if one_step:
-            t = t[:1]
-        features = links.features
-        if twin:
-            if not self._is_twin_batch(pose, features, link_mask, t, context, one_step):
-                raise InputError("twin = True but the batch is not B unconditional examples "
-                                 "followed by the same B conditioned",
-                                 fix="build it as guidance.guided_noise does, or pass "
-                                     "twin=False")
-            pose, features = pose[:B // 2], features[:B // 2]
-        x = features + F.linear(pose, w[:, :cfg.pose_dim])                  # (B | B/2, L, d)
-        c = self.time_mlp(timestep_embedding(t, cfg.time_embed).to(x.dtype))    # (B | 1, d)
+        x = links.features + F.linear(pose, self.robot_in.weight[:, :cfg.pose_dim])  # (B, L, d)
+        step = self.conditioning(t)
         for i, block in enumerate(self.blocks):
-            kv = (context.keys[i], context.values[i]) if context.rows.numel() else (None, None)
-            x = block(x, c, link_mask, context.rows, *kv, context.tail, twin=twin and i == 0,
-                      group=context.group)
-        shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
-        h = adaln(x, shift, scale)
-        eps = torch.cat([self.head_translation(h), self.head_rotation(h)], dim=-1)
-        return torch.where(valid, eps, 0.0)
+            k, v, kv_heads = context.block(i)
+            x = block(x, step.blocks[i], link_mask, context.rows, k, v, context.tail,
+                      group=context.group, kv_heads=kv_heads)
+        return torch.where(valid, self._heads(x, step.out), 0.0)
+
+    def predict(self, pose: torch.Tensor, links: LinkContext, step: StepConditioning,
+                context: ObjectContext | None = None) -> torch.Tensor:
+        """The sampler's forward: every example at one diffusion step, its step-independent
+        inputs computed once per run (their checks with them).
+
+        Args:
+            pose: (B, L, 6) noisy poses (normalised object-centric frame).
+            links: :meth:`link_context` of the B examples.
+            step: the step's folded modulations (:meth:`step_conditioning`).
+            context: None — the B examples unconditional; or the object context of the guided
+                2B batch (``guidance.guidance_context``: B unconditional rows, then the B
+                conditioned, ``tail`` = B). The two copies share the pose and links, so the
+                first block's self-attention runs once for both (``twin``).
+
+        Returns:
+            (B, L, 6) ε̂ (unconditional), or (2B, L, 6): the B unconditional predictions, then
+            the B conditioned; zero at padded links. What :meth:`forward` gives for the same
+            examples (the guided batch: repeated twice, conditioned as ``context`` says), to
+            float rounding.
+        """
+        B, L = links.link_mask.shape
+        if pose.shape != (B, L, self.cfg.pose_dim):
+            raise InputError(f"pose {tuple(pose.shape)} does not match the link context "
+                             f"({B}, {L})", fix=f"pass pose (B, L, {self.cfg.pose_dim})")
+        guided = context is not None and context.rows.numel() > 0
+        if guided and context.tail != B:
+            raise InputError(f"a guided batch's context must condition its last {B} of "
+                             f"{2 * B} rows, got tail {context.tail}",
+                             fix="build it with guidance.guidance_context")
+        key_mask = links.link_mask if links.padded else None
+        if links.padded:
+            pose = torch.where(links.link_mask[..., None], pose, 0.0)
+        x = links.features + F.linear(pose, self.robot_in.weight[:, :self.cfg.pose_dim])
+        if not guided:
+            none = torch.empty(0, dtype=torch.long, device=x.device)       # no conditioned row
+            for i, block in enumerate(self.blocks):
+                x = block(x, step.blocks[i], key_mask, none, None, None)
+        else:
+            twice = None if key_mask is None else key_mask.repeat(2, 1)
+            for i, block in enumerate(self.blocks):
+                k, v, kv_heads = context.block(i)
+                x = block(x, step.blocks[i], key_mask if i == 0 else twice, context.rows, k, v,
+                          B, twin=i == 0, group=context.group, kv_heads=kv_heads)
+            key_mask = twice
+        eps = self._heads(x, step.out)
+        return eps if key_mask is None else torch.where(key_mask[..., None], eps, 0.0)
 
 
 def _run_length(tokens: torch.Tensor) -> int:

@@ -35,7 +35,7 @@ def check_scale(scale: float) -> None:
                          fix="use e.g. 1.25 (the paper's setting); 1 = conditional only")
 
 
-def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Tensor,
+def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Tensor | None,
                  link_mask: torch.Tensor, t: torch.Tensor, object_tokens: torch.Tensor | None,
                  scale: float, *, context: ObjectContext | None = None,
                  links: LinkContext | None = None) -> torch.Tensor:
@@ -43,14 +43,14 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
 
     Args:
         model: the denoiser.
-        pose: (B, L, 6) noisy poses; link_latent: (B, L, link_latent); link_mask: (B, L) bool
-            True = valid link; t: (B,) long steps.
+        pose: (B, L, 6) noisy poses; link_latent: (B, L, link_latent) (None when ``links`` is
+            given); link_mask: (B, L) bool True = valid link; t: (B,) long steps.
         object_tokens: (B, P, object_latent) object tokens (s_O appended).
         scale: guidance scale s (finite; 0 = unconditional, 1 = conditional).
         context: :func:`guidance_context` of the object tokens, computed once per sampling run
             (then ``object_tokens`` may be None).
-        links: the model's :meth:`~SomoDenoiser.link_context` of the 2B batch (link_latent /
-            link_mask repeated twice), computed once per sampling run.
+        links: the model's :meth:`~SomoDenoiser.link_context` of the B examples, computed once
+            per sampling run.
 
     Returns:
         (B, L, 6) guided noise (1 − s)·ε̂(uncond) + s·ε̂(cond); zero at padded links.
@@ -63,10 +63,21 @@ def guided_noise(model: SomoDenoiser, pose: torch.Tensor, link_latent: torch.Ten
         context = guidance_context(model, object_tokens)
     B = pose.shape[0]
     if links is None:
-        links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
-    eps = model(pose.repeat(2, 1, 1), None, links.link_mask, t.repeat(2), context=context,
-                links=links, twin=bool((t == t[0]).all()))
-    eps_uncond, eps_cond = eps[:B], eps[B:]
+        if link_latent is None:
+            raise InputError("guided_noise needs link_latent or links", fix="pass one of them")
+        links = model.link_context(link_latent, link_mask)
+    if bool((t == t[0]).all()):              # one step: the 2B batch as twins
+        eps = model.predict(pose, links, model.conditioning(t[:1]), context)
+    else:
+        twice = LinkContext(links.features.repeat(2, 1, 1), links.link_mask.repeat(2, 1),
+                            links.padded)
+        eps = model(pose.repeat(2, 1, 1), None, twice.link_mask, t.repeat(2),
+                    context=context, links=twice)
+    return combine(eps[:B], eps[B:], scale)
+
+
+def combine(eps_uncond: torch.Tensor, eps_cond: torch.Tensor, scale: float) -> torch.Tensor:
+    """Eq. 8: (1 − s)·ε̂(uncond) + s·ε̂(cond), both (B, L, 6)."""
     return (1 - scale) * eps_uncond + scale * eps_cond
 
 
@@ -151,6 +162,12 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
     check_scale(scale)
     check_threads(threads)
     B, L = link_mask.shape
+    if link_latent.shape[:2] != (B, L) or (object_tokens is not None
+                                           and object_tokens.shape[0] != B):
+        raise InputError(f"link_latent {tuple(link_latent.shape)}, object_tokens "
+                         f"{None if object_tokens is None else tuple(object_tokens.shape)} and "
+                         f"link_mask {tuple(link_mask.shape)} disagree",
+                         fix="pass one row of each per example")
     dev, dtype = link_latent.device, link_latent.dtype
     shape = (B, L, model.cfg.pose_dim)
     if noise is None:
@@ -189,21 +206,19 @@ def _denoise(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Ten
              link_mask: torch.Tensor, object_tokens: torch.Tensor | None, noise: DDIMNoise,
              moves: list[tuple[int, int]], eta: float, scale: float) -> torch.Tensor:
     """The DDIM loop of :func:`sample_ddim` with its noise drawn beforehand → (B, L, 6)
-    p^(0)."""
+    p^(0). Everything that does not change over the steps — the object context, the link
+    context, every step's modulations — is computed before the loop."""
     B = link_mask.shape[0]
-    valid = link_mask[..., None].to(link_latent.dtype)
-    x, z = noise.x_T * valid, noise.z
-    if object_tokens is None:
-        context, links = None, model.link_context(link_latent, link_mask)
-    else:
-        context = guidance_context(model, object_tokens)
-        links = model.link_context(link_latent.repeat(2, 1, 1), link_mask.repeat(2, 1))
-    for (t, t_prev), zi in zip(moves, z):
-        tt = torch.full((B,), t, dtype=torch.long, device=link_latent.device)
-        if object_tokens is None:
-            eps = model(x, None, link_mask, tt, links=links)
-        else:
-            eps = guided_noise(model, x, link_latent, link_mask, tt, None, scale,
-                               context=context, links=links)
-        x = schedule.ddim_step(x, eps, t, t_prev, eta, noise=zi) * valid
+    links = model.link_context(link_latent, link_mask)
+    context = None if object_tokens is None else guidance_context(model, object_tokens)
+    steps = model.step_conditioning([t for t, _ in moves])
+    valid = link_mask[..., None].to(link_latent.dtype) if links.padded else None
+    x = noise.x_T if valid is None else noise.x_T * valid
+    for (t, t_prev), zi, step in zip(moves, noise.z, steps):
+        eps = model.predict(x, links, step, context)
+        if context is not None:
+            eps = combine(eps[:B], eps[B:], scale)
+        x = schedule.ddim_step(x, eps, t, t_prev, eta, noise=zi)
+        if valid is not None:
+            x = x * valid
     return x
