@@ -152,8 +152,11 @@ SAMPLE_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
     (pa.field("partial_view", pa.int32(), nullable=False),
      "-1: the full object cloud; v >= 0: the embed stage's one-side partial view v"),
     (pa.field("sample_seconds", pa.float32(), nullable=False),
-     "s per grasp of denoising (its batch's time shared by its grasps)"),
-    (pa.field("ik_seconds", pa.float32(), nullable=False), "s per grasp of IK, likewise"),
+     "s per grasp of denoising: the sampling run's wall time, its denoising share (by thread "
+     "time) spread over every grasp"),
+    (pa.field("ik_seconds", pa.float32(), nullable=False),
+     "s per grasp of IK: the run's wall time, the hand's IK share spread over its grasps "
+     "(sample + ik seconds, summed over a run's grasps, = its wall time)"),
 )
 OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS + \
     SAMPLE_COLUMNS

@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from shared_assets import REPO
 from torch import nn
 
 from pipeline.core.errors import InputError
@@ -463,6 +464,37 @@ def test_sampler_runs_batches_side_by_side_with_the_samples_of_one_after_another
     assert torch.get_num_threads() == 1
     with pytest.raises(InputError):
         SampleConfig(threads=-1)
+
+
+def test_sampled_grasps_do_not_depend_on_the_threads_their_ik_overlaps(model):
+    """sample_grasps on two real hands: with two threads a hand's IK runs as soon as its batch
+    is denoised, beside the other batch — the same poses, joints and iterations as one thread;
+    the run's wall time is split between sampling and IK, both shares positive."""
+    from pipeline.hands.ik import IKConfig
+    from pipeline.hands.kinematics import HandKinematics
+    from pipeline.hands.model import load_hand
+    from pipeline.somo.config import SampleConfig
+    from pipeline.somo.dataset import HandTokens
+    from pipeline.somo.sampler import ObjectCondition, sample_grasps
+    g = np.random.default_rng(18)
+    kins = [HandKinematics(load_hand(REPO / "data" / "hands" / name).kinematic_spec(),
+                           dtype=torch.float64) for name in ("gen_parallel_jaw", "gen_three_finger")]
+    hands = [HandTokens(f"h{i}", tuple(k.spec.token_links),
+                        g.standard_normal((len(k.spec.token_links), 64)).astype(np.float32))
+             for i, k in enumerate(kins)]
+    conds = [ObjectCondition("o", g.standard_normal((8, 65)).astype(np.float32),
+                             np.zeros(3), 0.05)]
+    pairs = [(0, 0), (1, 0)]
+    runs = [sample_grasps(model, DDPMSchedule(), hands, kins, conds, pairs, 3,
+                          SampleConfig(steps=3, threads=t), IKConfig(max_iterations=8),
+                          torch.Generator().manual_seed(19)) for t in (1, 2)]
+    for a, b in zip(*runs):
+        assert (a.hand, a.object_id) == (b.hand, b.object_id)
+        for f in ("link_pose", "q", "root_pose", "iterations", "converged", "position_error"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f
+        assert b.sample_seconds[0] > 0 and b.ik_seconds[0] > 0
+    assert [r.q.shape for r in runs[0]] == [(3, k.spec.n_joints) for k in kins]
+    assert torch.get_num_threads() == 1
 
 
 def test_sampler_batches_never_mix_link_counts():

@@ -8,12 +8,15 @@ links: a padded link costs the denoiser as much as a real one (the default hands
 inverse kinematics (:func:`pipeline.hands.ik.solve_ik`). Poses come back in the object frame:
 ``t = t̃ · s_O + c_O``, ``r = r̃ · π`` with the c_O / s_O of the point set the object tokens were
 computed from (the full cloud, or a partial view's own). On CPU the batches run side by side,
-one Python thread and one torch thread each (:func:`sample_link_poses`). Times: the wall time of
-all the sampling shared equally by every grasp; IK's per hand, shared by the hand's grasps.
+one Python thread and one torch thread each (:func:`sample_link_poses`), and a hand's IK runs in
+the thread that denoised its last batch, beside the other batches (:func:`sample_grasps`).
+Times: the run's wall time split between the sampling (shared equally by every grasp) and each
+hand's IK (shared by its grasps) in proportion to their thread time.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -24,7 +27,7 @@ import torch
 from pipeline.core.provenance import package_version
 from pipeline.geometry.rotations import vec_to_pose
 from pipeline.grasps.table import grasp_table
-from pipeline.hands.ik import IKConfig, solve_ik
+from pipeline.hands.ik import IKConfig, IKResult, solve_ik
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.somo.config import SampleConfig
 from pipeline.somo.dataset import (
@@ -125,28 +128,43 @@ def sample_link_poses(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[H
 
     Returns (per pair: (n, L_h, 6) metric link poses, object frame; (len(pairs) · n,) seconds
     per example: the wall time of all the sampling shared equally)."""
-    dev = next(model.parameters()).device
-    examples = [(p, k) for p in range(len(pairs)) for k in range(n)]
-    out = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
-    lengths = [len(hands[pairs[p][0]].link_names) for p, _ in examples]
     t0 = time.perf_counter()
-    jobs = [_batch(hands, conditions, pairs, examples, batch, model.cfg.pose_dim, schedule,
-                   cfg, generator, dev) for batch in batches(lengths, cfg.batch_size)]
-    threads = (cfg.threads or torch.get_num_threads()) if dev.type == "cpu" else 1
+    run = _Run(model, schedule, hands, conditions, pairs, n, cfg, generator)
+    if len(run.jobs) == 1:                                   # a lone batch: cut into parts
+        run.denoise(run.jobs[0], run.threads)
+    else:
+        side_by_side(run.denoise, run.jobs, run.threads)
+    secs = (time.perf_counter() - t0) / max(len(run.examples), 1)
+    return run.poses, np.full(len(run.examples), secs)
 
-    def run(job: _Batch, parts: int = 1) -> torch.Tensor:
-        x0 = sample_ddim(model, schedule, job.latent, job.mask, job.tokens, steps=cfg.steps,
-                         eta=cfg.eta, scale=cfg.guidance, threads=parts, noise=job.noise)
-        return denormalise_poses(x0.cpu().double(), job.centers, job.scales)
 
-    results = ([run(jobs[0], threads)] if len(jobs) == 1     # a lone batch: cut into parts
-               else side_by_side(run, jobs, threads))
-    for job, metric in zip(jobs, results):
+class _Run:
+    """One sampling run: its examples (pair, k), its denoiser batches with their noise (drawn
+    now, in batch order), and the metric link poses they fill in, per pair."""
+
+    def __init__(self, model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandTokens],
+                 conditions: list[ObjectCondition], pairs: list[tuple[int, int]], n: int,
+                 cfg: SampleConfig, generator: torch.Generator) -> None:
+        self.model, self.schedule, self.cfg = model, schedule, cfg
+        dev = next(model.parameters()).device
+        self.examples = [(p, k) for p in range(len(pairs)) for k in range(n)]
+        self.poses = [np.zeros((n, len(hands[h].link_names), 6), np.float32) for h, _ in pairs]
+        lengths = [len(hands[pairs[p][0]].link_names) for p, _ in self.examples]
+        self.jobs = [_batch(hands, conditions, pairs, self.examples, batch, model.cfg.pose_dim,
+                            schedule, cfg, generator, dev)
+                     for batch in batches(lengths, cfg.batch_size)]
+        self.threads = (cfg.threads or torch.get_num_threads()) if dev.type == "cpu" else 1
+
+    def denoise(self, job: _Batch, parts: int = 1) -> None:
+        """Sample one batch (cut into ``parts`` threads) and store its metric poses."""
+        cfg = self.cfg
+        x0 = sample_ddim(self.model, self.schedule, job.latent, job.mask, job.tokens,
+                         steps=cfg.steps, eta=cfg.eta, scale=cfg.guidance, threads=parts,
+                         noise=job.noise)
+        metric = denormalise_poses(x0.cpu().double(), job.centers, job.scales)
         for i, e in enumerate(job.examples):
-            p, k = examples[e]
-            out[p][k] = metric[i, :out[p].shape[1]].numpy()
-    secs = np.full(len(examples), (time.perf_counter() - t0) / max(len(examples), 1))
-    return out, secs
+            p, k = self.examples[e]
+            self.poses[p][k] = metric[i, :self.poses[p].shape[1]].numpy()
 
 
 def _batch(hands: list[HandTokens], conditions: list[ObjectCondition],
@@ -181,27 +199,66 @@ def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandT
                   kinematics: list[HandKinematics], conditions: list[ObjectCondition],
                   pairs: list[tuple[int, int]], n: int, cfg: SampleConfig, ik: IKConfig,
                   generator: torch.Generator) -> list[PairSamples]:
-    """``n`` grasps per (hand index, condition index) pair: sampled link poses, then IK."""
-    poses, secs = sample_link_poses(model, schedule, hands, conditions, pairs, n, cfg, generator)
-    results: list[PairSamples | None] = [None] * len(pairs)
-    for h in sorted({h for h, _ in pairs}):
-        idx = [p for p, (hh, _) in enumerate(pairs) if hh == h]
+    """``n`` grasps per (hand index, condition index) pair: sampled link poses, then IK.
+
+    A hand's IK starts as soon as the last batch holding its examples is denoised, in that
+    batch's thread: on CPU with T > 1 threads the (Python-bound) IK of one hand overlaps the
+    (matrix-bound) denoising of other batches. The poses and joint angles do not depend on the
+    order (every random number is drawn first; IK is deterministic). Times: the run's wall
+    time, split between the sampling (shared equally by every grasp) and each hand's IK
+    (shared by its grasps) in proportion to the thread time each took — so sample_seconds +
+    ik_seconds, summed over the grasps, is the wall time of the run."""
+    t0 = time.perf_counter()
+    run = _Run(model, schedule, hands, conditions, pairs, n, cfg, generator)
+    by_hand = {h: [p for p, (hh, _) in enumerate(pairs) if hh == h] for h, _ in pairs}
+    hands_of = [{pairs[run.examples[e][0]][0] for e in job.examples} for job in run.jobs]
+    waiting = {h: sum(h in hs for hs in hands_of) for h in by_hand}   # batches left per hand
+    lock = threading.Lock()
+    solved: dict[int, IKResult] = {}
+    busy = {"sampling": 0.0, **{h: 0.0 for h in by_hand}}
+
+    def solve(h: int) -> None:
         kin = kinematics[h]
-        vec = torch.from_numpy(np.concatenate([poses[p] for p in idx])).to(kin.device, kin.dtype)
-        t0 = time.perf_counter()
-        res = solve_ik(kin, vec_to_pose(vec), config=ik)
-        ik_secs = (time.perf_counter() - t0) / len(vec)
+        vec = torch.from_numpy(np.concatenate([run.poses[p] for p in by_hand[h]])).to(
+            kin.device, kin.dtype)
+        t = time.perf_counter()
+        solved[h] = solve_ik(kin, vec_to_pose(vec), config=ik)
+        busy[h] = time.perf_counter() - t
+
+    def task(j: int, parts: int = 1) -> None:
+        t = time.perf_counter()
+        run.denoise(run.jobs[j], parts)
+        dt = time.perf_counter() - t
+        with lock:
+            busy["sampling"] += dt
+            for h in hands_of[j]:
+                waiting[h] -= 1
+            ready = sorted(h for h in hands_of[j] if not waiting[h])
+        for h in ready:
+            solve(h)
+
+    if len(run.jobs) == 1:                                   # a lone batch: cut into parts
+        task(0, run.threads)
+    else:
+        side_by_side(task, list(range(len(run.jobs))), run.threads)
+    wall = time.perf_counter() - t0
+    work = max(sum(busy.values()), 1e-12)
+    sample_secs = wall * busy["sampling"] / work / max(len(run.examples), 1)
+    results: list[PairSamples | None] = [None] * len(pairs)
+    for h, idx in by_hand.items():
+        res = solved[h]
+        ik_secs = wall * busy[h] / work / (len(idx) * n)
         for j, p in enumerate(idx):
             sl = slice(j * n, (j + 1) * n)
             results[p] = PairSamples(
                 hand=hands[h].name, object_id=conditions[pairs[p][1]].object_id,
-                link_pose=poses[p], q=res.q[sl].detach().cpu().double().numpy(),
+                link_pose=run.poses[p], q=res.q[sl].detach().cpu().double().numpy(),
                 root_pose=res.root_pose[sl].detach().cpu().double().numpy(),
                 converged=res.converged[sl].cpu().numpy(),
                 iterations=res.iterations[sl].cpu().numpy(),
                 position_error=res.position_error[sl].detach().cpu().double().numpy(),
                 rotation_error=res.rotation_error[sl].detach().cpu().double().numpy(),
-                sample_seconds=secs[p * n:(p + 1) * n], ik_seconds=np.full(n, ik_secs))
+                sample_seconds=np.full(n, sample_secs), ik_seconds=np.full(n, ik_secs))
     return results  # type: ignore[return-value]
 
 
