@@ -18,19 +18,21 @@ C_l = ``link_latent``, C_o = ``object_latent``):
 
 Classifier-free guidance (§3.3): an example with ``cond = False`` is unconditional — its object
 tokens are not used (V_O ← 0) and its cross-attention sub-block is skipped (computed only for the
-conditioned rows), so its output does not depend on its object tokens at all. The object side of
-the cross-attention (projection, keys, values) does not depend on the diffusion step: a sampler
-computes it once (:meth:`SomoDenoiser.object_context`) and passes it to every step. So does the
-robot side: φ_link(e_l) and its share of the robot-token projection do not depend on the step
-either (:meth:`SomoDenoiser.link_context`). When every example of a batch is at the same
-diffusion step (sampling), the timestep embedding and every AdaLN modulation are computed once,
-for one row, and broadcast (the AdaLN shift / scale then fold into the layer norm's affine
-parameters); when the conditioned examples are the batch's last rows (the guided 2B batch), the
-cross-attention works on that slice, not on gathered / scattered rows; and when the two halves
-of a guided batch are copies of one another (``twin``: the same poses, links and step, only the
-condition differs), the first block's self-attention — the same for both — runs once, for one
-half. These are the same operations in another order: outputs agree with the general path to
-float rounding.
+conditioned rows), so its output does not depend on its object tokens at all.
+
+Two entry points. :meth:`SomoDenoiser.forward` is the general one (training: every example at its
+own step, any mix of conditioned rows, inputs checked at every call). :meth:`SomoDenoiser.predict`
+is the sampler's: every example at one step, and what does not change over a sampling run
+computed once for it — the object side of the cross-attention (projection, keys, values, split
+per head: :meth:`~SomoDenoiser.object_context`), the robot side (φ_link(e_l) and its share of the
+robot-token projection: :meth:`~SomoDenoiser.link_context`) and every step's timestep embedding
+and AdaLN modulations (the shift / scale folded into the layer norm's affine parameters:
+:meth:`~SomoDenoiser.step_conditioning`). It takes the guided 2B batch as the B
+examples once: the conditioned copy is the batch's last B rows, so the cross-attention works on
+that slice, and the first block's self-attention — the same for both copies — runs once
+(``twin``); a batch without padding skips the masks. These are the same operations in another
+order: the outputs are the general path's (tested to float rounding; equal to the bit in the
+default sample stage).
 
 Initialisation (DiT): linear layers Xavier-uniform with zero bias, timestep MLP N(0, 0.02²); every
 AdaLN modulation layer and the last layer of both heads are zero, so at initialisation every gate
@@ -421,32 +423,19 @@ class SomoDenoiser(nn.Module):
             t = t[:1]
         c = self.time_mlp(timestep_embedding(t, self.cfg.time_embed).to(
             self.robot_in.weight.dtype))                                        # (B | 1, d)
-        shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)
-        return StepConditioning([b.modulations(c) for b in self.blocks], AdaLN.of(shift, scale))
+        blocks = [b.modulations(c) for b in self.blocks]    # before the output layer's: the
+        shift, scale = self.modulation_out(F.silu(c)).chunk(2, dim=-1)  # order gradients sum in
+        return StepConditioning(blocks, AdaLN.of(shift, scale))
 
     def step_conditioning(self, steps: list[int]) -> list[StepConditioning]:
-        """The folded modulations of a sampling run's diffusion steps, computed together (one
-        (S, d) pass through the timestep MLP and each modulation layer instead of S one-row
-        passes) → one :class:`StepConditioning` per step, in order."""
+        """The folded modulations of a sampling run's diffusion steps, one per step in order —
+        each computed as :meth:`forward` computes a one-step batch's (one row through the
+        timestep MLP and the modulation layers: a GEMM of S rows rounds differently), so a
+        sampler's predictions equal forward's to the bit. Computed once per run and shared by
+        its batches."""
         dev = self.robot_in.weight.device
-        t = torch.tensor(steps, dtype=torch.long, device=dev)
-        c = self.time_mlp(timestep_embedding(t, self.cfg.time_embed).to(
-            self.robot_in.weight.dtype))                                        # (S, d)
-        S = len(steps)
-
-        def folded(shift: torch.Tensor, scale: torch.Tensor,
-                   gate: torch.Tensor | None = None) -> list[AdaLN]:
-            # (S, d) each → S folded modulations; unbind makes the S views in one call
-            sh, sc = shift.unbind(0), (1 + scale).unbind(0)
-            g = [None] * S if gate is None else gate[:, None, None].unbind(0)
-            return [AdaLN(sh[i], sc[i], g[i], True) for i in range(S)]
-
-        blocks = []
-        for b in self.blocks:
-            m = b.modulation(F.silu(c)).chunk(9, dim=-1)
-            blocks.append(list(zip(folded(*m[0:3]), folded(*m[3:6]), folded(*m[6:9]))))
-        out = folded(*self.modulation_out(F.silu(c)).chunk(2, dim=-1))
-        return [StepConditioning([blk[i] for blk in blocks], out[i]) for i in range(S)]
+        return [self.conditioning(torch.tensor([t], dtype=torch.long, device=dev))
+                for t in steps]
 
     def _validate(self, pose: torch.Tensor, links_ok: bool, link_mask: torch.Tensor,
                   t: torch.Tensor | None) -> None:

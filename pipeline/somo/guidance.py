@@ -21,7 +21,12 @@ import torch
 
 from pipeline.core.devices import torch_threads
 from pipeline.core.errors import InputError
-from pipeline.somo.denoiser import LinkContext, ObjectContext, SomoDenoiser
+from pipeline.somo.denoiser import (
+    LinkContext,
+    ObjectContext,
+    SomoDenoiser,
+    StepConditioning,
+)
 from pipeline.somo.schedule import DDPMSchedule, check_eta
 
 T = TypeVar("T")
@@ -121,6 +126,12 @@ def _moves(schedule: DDPMSchedule, steps: int) -> list[tuple[int, int]]:
     return [(t, ts[i + 1] if i + 1 < len(ts) else -1) for i, t in enumerate(ts)]
 
 
+def step_conditioning(model: SomoDenoiser, schedule: DDPMSchedule, steps: int
+                      ) -> list[StepConditioning]:
+    """The model's modulations of every step of a DDIM run of S = ``steps``, in order."""
+    return model.step_conditioning([t for t, _ in _moves(schedule, steps)])
+
+
 def check_threads(threads: int) -> None:
     """Raise InputError unless ``threads`` is a positive integer."""
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
@@ -133,7 +144,8 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
                 link_mask: torch.Tensor, object_tokens: torch.Tensor | None, *,
                 steps: int = 100, eta: float = 1.0, scale: float = 1.25,
                 generator: torch.Generator | None = None, threads: int = 1,
-                noise: DDIMNoise | None = None) -> torch.Tensor:
+                noise: DDIMNoise | None = None,
+                conditioning: list[StepConditioning] | None = None) -> torch.Tensor:
     """Guided DDIM sampling of link poses from N(0, I) (the model's train/eval mode is left as
     it is).
 
@@ -152,6 +164,8 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
             number is drawn beforehand in the order one batch would draw it (x_T, then each
             step's z: :func:`draw_noise`), so the samples do not depend on the cut.
         noise: the run's random numbers drawn already (:func:`draw_noise` of this batch).
+        conditioning: every step's modulations, :func:`step_conditioning` (computed here when
+            not given; a sampler with several batches computes them once for all).
 
     Returns:
         (B, L, 6) sampled clean poses p^(0) (normalised object-centric frame); zero at padded
@@ -176,10 +190,15 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
         raise InputError(f"noise drawn for {tuple(noise.x_T.shape)} × {len(noise.z)} steps, "
                          f"the batch is {shape} × {len(moves)}",
                          fix="draw it with draw_noise for this batch and these steps")
+    if conditioning is None:
+        conditioning = step_conditioning(model, schedule, steps)
+    elif len(conditioning) != len(moves):
+        raise InputError(f"conditioning for {len(conditioning)} steps, the run has "
+                         f"{len(moves)}", fix="compute it with step_conditioning for these steps")
     parts = min(threads, B) if dev.type == "cpu" else 1
     if parts == 1:
         return _denoise(model, schedule, link_latent, link_mask, object_tokens, noise, moves,
-                        eta, scale)
+                        conditioning, eta, scale)
     cuts = [round(B * k / parts) for k in range(parts + 1)]
     rows = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
@@ -187,7 +206,7 @@ def sample_ddim(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.
         with torch.no_grad():                  # grad mode is per thread
             return _denoise(model, schedule, link_latent[r], link_mask[r],
                             None if object_tokens is None else object_tokens[r],
-                            noise.rows(r), moves, eta, scale)
+                            noise.rows(r), moves, conditioning, eta, scale)
 
     return torch.cat(side_by_side(part, rows, parts))
 
@@ -204,14 +223,14 @@ def side_by_side(fn: Callable[[T], R], items: list[T], threads: int) -> list[R]:
 
 def _denoise(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Tensor,
              link_mask: torch.Tensor, object_tokens: torch.Tensor | None, noise: DDIMNoise,
-             moves: list[tuple[int, int]], eta: float, scale: float) -> torch.Tensor:
-    """The DDIM loop of :func:`sample_ddim` with its noise drawn beforehand → (B, L, 6)
-    p^(0). Everything that does not change over the steps — the object context, the link
-    context, every step's modulations — is computed before the loop."""
+             moves: list[tuple[int, int]], steps: list[StepConditioning], eta: float,
+             scale: float) -> torch.Tensor:
+    """The DDIM loop of :func:`sample_ddim` with its noise and step modulations computed
+    beforehand → (B, L, 6) p^(0). What else does not change over the steps — the object
+    context, the link context — is computed before the loop."""
     B = link_mask.shape[0]
     links = model.link_context(link_latent, link_mask)
     context = None if object_tokens is None else guidance_context(model, object_tokens)
-    steps = model.step_conditioning([t for t, _ in moves])
     valid = link_mask[..., None].to(link_latent.dtype) if links.padded else None
     x = noise.x_T if valid is None else noise.x_T * valid
     for (t, t_prev), zi, step in zip(moves, noise.z, steps):

@@ -37,7 +37,13 @@ from pipeline.somo.dataset import (
     denormalise_poses,
 )
 from pipeline.somo.denoiser import SomoDenoiser
-from pipeline.somo.guidance import DDIMNoise, draw_noise, sample_ddim, side_by_side
+from pipeline.somo.guidance import (
+    DDIMNoise,
+    draw_noise,
+    sample_ddim,
+    side_by_side,
+    step_conditioning,
+)
 from pipeline.somo.schedule import DDPMSchedule
 
 
@@ -153,6 +159,8 @@ class _Run:
         self.jobs = [_batch(hands, conditions, pairs, self.examples, batch, model.cfg.pose_dim,
                             schedule, cfg, generator, dev)
                      for batch in batches(lengths, cfg.batch_size)]
+        with torch.no_grad():
+            self.conditioning = step_conditioning(model, schedule, cfg.steps)  # for every batch
         self.threads = (cfg.threads or torch.get_num_threads()) if dev.type == "cpu" else 1
 
     def denoise(self, job: _Batch, parts: int = 1) -> None:
@@ -160,7 +168,7 @@ class _Run:
         cfg = self.cfg
         x0 = sample_ddim(self.model, self.schedule, job.latent, job.mask, job.tokens,
                          steps=cfg.steps, eta=cfg.eta, scale=cfg.guidance, threads=parts,
-                         noise=job.noise)
+                         noise=job.noise, conditioning=self.conditioning)
         metric = denormalise_poses(x0.cpu().double(), job.centers, job.scales)
         for i, e in enumerate(job.examples):
             p, k = self.examples[e]
