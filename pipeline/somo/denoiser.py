@@ -168,7 +168,7 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
         return out.transpose(1, 2).reshape(B, N, d)
     kt, vs = split_heads(k, v, heads) if kv_heads is None else kv_heads
     if key_mask is None:
-        bias, beta = _ZERO, 0.0
+        bias, beta = q.new_zeros(()), 0.0          # ignored (beta = 0); baddbmm needs one
     else:
         bias = q.new_zeros(B, 1, key_mask.shape[1]).masked_fill(~key_mask[:, None],
                                                                  float("-inf"))
@@ -176,9 +176,6 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, heads: int,
     outs = [torch.bmm(torch.baddbmm(bias, qh, kh, beta=beta, alpha=dh ** -0.5).softmax(-1), vh)
             for qh, kh, vh in zip(q.split(dh, -1), kt, vs)]
     return torch.cat(outs, dim=-1)
-
-
-_ZERO = torch.zeros(())         # the ignored bias of an unmasked baddbmm (beta = 0)
 
 
 def split_heads(k: torch.Tensor, v: torch.Tensor, heads: int
