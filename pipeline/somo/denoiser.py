@@ -434,15 +434,17 @@ class SomoDenoiser(nn.Module):
         return [self.conditioning(torch.tensor([t], dtype=torch.long, device=dev))
                 for t in steps]
 
-    def _validate(self, pose: torch.Tensor, links_ok: bool, link_mask: torch.Tensor,
-                  t: torch.Tensor | None) -> None:
+    def _validate(self, pose: torch.Tensor, link_latent: torch.Tensor | None,
+                  links: LinkContext | None, link_mask: torch.Tensor, t: torch.Tensor) -> None:
+        """forward's input checks (shapes, mask dtype, at least one link per example)."""
         cfg = self.cfg
         B, L = link_mask.shape
-        if pose.shape != (B, L, cfg.pose_dim) or not links_ok or (
-                t is not None and t.shape != (B,)):
-            raise InputError(f"denoiser inputs disagree: pose {tuple(pose.shape)}, "
-                             f"link_mask {tuple(link_mask.shape)}"
-                             + ("" if t is None else f", t {tuple(t.shape)}"),
+        latent_ok = links is not None or (link_latent is not None and
+                                          link_latent.shape == (B, L, cfg.link_latent))
+        if pose.shape != (B, L, cfg.pose_dim) or not latent_ok or t.shape != (B,):
+            raise InputError(f"denoiser inputs disagree: pose {tuple(pose.shape)}, link_latent "
+                             f"{None if link_latent is None else tuple(link_latent.shape)}, "
+                             f"link_mask {tuple(link_mask.shape)}, t {tuple(t.shape)}",
                              fix=f"pass pose (B, L, {cfg.pose_dim}), link_latent "
                                  f"(B, L, {cfg.link_latent}), link_mask (B, L), t (B,)")
         if link_mask.dtype != torch.bool:
@@ -487,9 +489,7 @@ class SomoDenoiser(nn.Module):
         """
         cfg = self.cfg
         B, L = link_mask.shape
-        latent_ok = links is not None or (link_latent is not None and
-                                          link_latent.shape == (B, L, cfg.link_latent))
-        self._validate(pose, latent_ok, link_mask, t)
+        self._validate(pose, link_latent, links, link_mask, t)
         if context is None:
             if cond is None:
                 cond = torch.full((B,), object_tokens is not None, dtype=torch.bool,

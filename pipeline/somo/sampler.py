@@ -223,7 +223,8 @@ def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandT
     waiting = {h: sum(h in hs for hs in hands_of) for h in by_hand}   # batches left per hand
     lock = threading.Lock()
     solved: dict[int, IKResult] = {}
-    busy = {"sampling": 0.0, **{h: 0.0 for h in by_hand}}
+    denoise_busy = [0.0]                                    # thread seconds: all denoising,
+    ik_busy = {h: 0.0 for h in by_hand}                     # and each hand's IK
 
     def solve(h: int) -> None:
         kin = kinematics[h]
@@ -231,14 +232,14 @@ def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandT
             kin.device, kin.dtype)
         t = time.perf_counter()
         solved[h] = solve_ik(kin, vec_to_pose(vec), config=ik)
-        busy[h] = time.perf_counter() - t
+        ik_busy[h] = time.perf_counter() - t
 
     def task(j: int, parts: int = 1) -> None:
         t = time.perf_counter()
         run.denoise(run.jobs[j], parts)
         dt = time.perf_counter() - t
         with lock:
-            busy["sampling"] += dt
+            denoise_busy[0] += dt
             for h in hands_of[j]:
                 waiting[h] -= 1
             ready = sorted(h for h in hands_of[j] if not waiting[h])
@@ -250,12 +251,12 @@ def sample_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[HandT
     else:
         side_by_side(task, list(range(len(run.jobs))), run.threads)
     wall = time.perf_counter() - t0
-    work = max(sum(busy.values()), 1e-12)
-    sample_secs = wall * busy["sampling"] / work / max(len(run.examples), 1)
+    work = max(denoise_busy[0] + sum(ik_busy.values()), 1e-12)
+    sample_secs = wall * denoise_busy[0] / work / max(len(run.examples), 1)
     results: list[PairSamples | None] = [None] * len(pairs)
     for h, idx in by_hand.items():
         res = solved[h]
-        ik_secs = wall * busy[h] / work / (len(idx) * n)
+        ik_secs = wall * ik_busy[h] / work / (len(idx) * n)
         for j, p in enumerate(idx):
             sl = slice(j * n, (j + 1) * n)
             results[p] = PairSamples(
