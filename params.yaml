@@ -24,6 +24,7 @@ objects:
     preprocess_resolution: 30
     mcts_iterations: 60        # CoACD search budget (its default 150 is ~3x slower)
     mcts_depth: 2
+    max_input_faces: 20000     # denser meshes (scans) are simplified before decomposition (CoACD: minutes otherwise)
 
 grasps:
   dir: artifacts/grasps        # `import` default output: <source stem>.parquet (+ .rejects.parquet, .cmap.zarr)

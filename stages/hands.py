@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from pipeline.core.errors import HandFolderError, SomoError
 from pipeline.core.params import option_or_param, resolve_path
+from pipeline.geometry.simplify import DISPLAY_FACES
 from pipeline.hands.folder import discover
 from pipeline.hands.model import load_hand
 from pipeline.hands.record import HandRecord, compute_hand_record
@@ -68,6 +69,15 @@ def _report(rec: HandRecord) -> list[str]:
     for i, n in enumerate(h.token_links):
         lines.append(f"    {i:2d} {n:32s} radius {rec.link_radius[i] * 100:6.2f} cm  parent "
                      f"{h.link_parents[i] or '-'}")
+    if rec.mesh_sizes:
+        nv, nf = sum(r[1] for r in rec.mesh_sizes), sum(r[2] for r in rec.mesh_sizes)
+        lines.append(f"  meshes ({len(rec.mesh_sizes)} files): {nv:,} vertices, {nf:,} faces; "
+                     f"largest {rec.mesh_sizes[0][0]} ({rec.mesh_sizes[0][1]:,} vertices)")
+        dense = [r for r in rec.mesh_sizes if r[2] > DISPLAY_FACES]
+        if dense:
+            lines.append(f"    {len(dense)} over {DISPLAY_FACES:,} faces (e.g. "
+                         f"{dense[0][0]}): renders use a simplified copy, the simulators each "
+                         "link's capped convex hull; the link samples use the full mesh")
     kin_only = [l.name for l in h.robot.links if l.name not in set(h.token_links)]
     if kin_only:
         lines.append(f"  kinematic-only links ({len(kin_only)}): {', '.join(kin_only)}")

@@ -69,7 +69,11 @@ def build(objects_dir: DirOpt = None,
                                     root=root),
         mcts_iterations=param(params, "objects.decomposition.mcts_iterations", int, root=root),
         mcts_depth=param(params, "objects.decomposition.mcts_depth", int, root=root),
+        max_input_faces=param(params, "objects.decomposition.max_input_faces", int, root=root),
         seed=s)
+    if dp.max_input_faces < 4:
+        raise ParamsError(f"objects.decomposition.max_input_faces {dp.max_input_faces} is below 4",
+                          path=root / "params.yaml", fix="use a face budget such as 20000")
     sources = discover_objects(d)
     if not sources:
         raise InputError("no object folder (<dataset>/<name>/ with a mesh) here", path=d,

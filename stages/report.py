@@ -39,6 +39,7 @@ from pipeline.report.renders import (
     GREEN,
     GREY,
     OBJECT,
+    display_mesh,
     hand_meshes,
     posed_hand,
     render_scene,
@@ -77,8 +78,8 @@ def _renders(grasps: pa.Table, rows: list[dict], *, root: Path, params: dict, pe
         for o in objs[:per_hand]:
             if o not in meshes:
                 so = read_object(objects_store, o)
-                meshes[o] = trimesh.Trimesh(so.arrays["mesh_vertices"], so.arrays["mesh_faces"],
-                                            process=False)
+                meshes[o] = display_mesh(trimesh.Trimesh(so.arrays["mesh_vertices"],
+                                                         so.arrays["mesh_faces"], process=False))
             color = GREEN if free.get(h) else GREY
             imgs = []
             for want in (True, False):
@@ -87,9 +88,9 @@ def _renders(grasps: pa.Table, rows: list[dict], *, root: Path, params: dict, pe
                     imgs.append(None)
                     continue
                 row = grasps.take(pa.array(idx[:1]))
-                hand_mesh = posed_hand(hm, kin, q_matrix(row)[0], pose_matrices(row)[0])
-                imgs.append(image_png(render_scene([(meshes[o], OBJECT), (hand_mesh, color)],
-                                                   size=size)))
+                links = posed_hand(hm, kin, q_matrix(row)[0], pose_matrices(row)[0])
+                imgs.append(image_png(render_scene([(meshes[o], OBJECT)] +
+                                                   [(m, color) for m in links], size=size)))
             out.append(Render(h, o, bool(free.get(h)), imgs[0], imgs[1]))
     return out
 

@@ -68,6 +68,16 @@ class MeshCache:
             self._cache[path] = m
         return self._cache[path]
 
+    def sizes(self, relative_to: Path) -> tuple[tuple[str, int, int], ...]:
+        """(file relative to ``relative_to`` when inside it, vertices, faces) of every mesh
+        loaded so far, largest first."""
+        out = []
+        for p, m in self._cache.items():
+            name = p.relative_to(relative_to).as_posix() if p.is_relative_to(relative_to) \
+                else str(p)
+            out.append((name, len(m.vertices), len(m.faces)))
+        return tuple(sorted(out, key=lambda r: (-r[1], r[0])))
+
 
 def geometry_mesh(g: Geometry, cache: MeshCache, line: int | None = None) -> trimesh.Trimesh:
     """One URDF geometry as a triangle mesh in its own (visual/collision) frame."""

@@ -38,6 +38,7 @@ class HandRecord:
     n_points: int
     seed: int
     warnings: tuple[str, ...]
+    mesh_sizes: tuple[tuple[str, int, int], ...] = ()   # (mesh file, vertices, faces) as loaded
 
 
 def compute_hand_record(hand: HandModel, *, n_points: int = 512, seed: int = 0) -> HandRecord:
@@ -74,4 +75,4 @@ def compute_hand_record(hand: HandModel, *, n_points: int = 512, seed: int = 0) 
                             "the hand's spread)")
     return HandRecord(hand, points, np.stack([s.centroid for s in surfaces]), radius,
                       np.stack([s.extent for s in surfaces]), sign, q_open, q_closed, n_points,
-                      seed, tuple(warnings))
+                      seed, tuple(warnings), cache.sizes(hand.source.hand_dir))

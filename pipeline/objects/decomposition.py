@@ -19,6 +19,7 @@ import trimesh
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.errors import InputError
+from pipeline.geometry.simplify import simplify
 
 METHODS = ("coacd", "vhacd")
 
@@ -32,6 +33,7 @@ class DecompositionParams:
     mcts_iterations: int = 60        # CoACD search budget (its default 150 is ~3× slower)
     mcts_depth: int = 2
     seed: int = 0
+    max_input_faces: int = 20_000    # denser meshes are simplified before the solver (see decompose)
 
 
 @dataclass(frozen=True)
@@ -109,10 +111,31 @@ def cache_key(mesh: trimesh.Trimesh, p: DecompositionParams) -> str:
     return h.hexdigest()
 
 
+def is_convex(mesh: trimesh.Trimesh, rtol: float = 1e-4) -> bool:
+    """Whether a closed mesh is convex: its volume equals its convex hull's (to ``rtol``).
+
+    trimesh's ``is_convex`` tests the angle between adjacent faces against a fixed tolerance,
+    so a finely tessellated non-convex mesh (a 300k-vertex scanned torus: neighbouring faces
+    nearly coplanar) passes it; the volume test does not depend on the tessellation. An open
+    mesh has no volume and counts as non-convex (it is decomposed).
+    """
+    if not mesh.is_watertight:
+        return False
+    hull = mesh.convex_hull.volume
+    return hull > 0 and abs(hull - abs(mesh.volume)) <= rtol * hull
+
+
 def decompose(mesh: trimesh.Trimesh, p: DecompositionParams, cache_dir: Path | None
               ) -> tuple[ConvexParts, bool]:
-    """(parts in the object frame, from_cache). A convex mesh is its own single part."""
-    if mesh.is_convex:
+    """(parts in the object frame, from_cache). A convex mesh is its own single part.
+
+    A mesh over ``p.max_input_faces`` faces is decimated to that budget before the solver: CoACD
+    took 235 s on a 624k-face scanned torus (1.3 s after simplification, the same 8 parts),
+    and its voxel preprocessing keeps no detail finer than 1/``preprocess_resolution`` of the
+    object, which the decimation's sub-millimetre error is far below. The cache key is the
+    full mesh's.
+    """
+    if is_convex(mesh):
         return _pack([(mesh.vertices, mesh.faces)]), False
     unit, centre, size = _normalise(mesh)
     key = cache_key(unit, p)
@@ -122,7 +145,7 @@ def decompose(mesh: trimesh.Trimesh, p: DecompositionParams, cache_dir: Path | N
         with np.load(path) as z:
             parts = ConvexParts(z["vertices"], z["faces"], z["offsets"])
     else:
-        parts = _pack(_run(unit, p))
+        parts = _pack(_run(simplify(unit, p.max_input_faces), p))
         if path is not None:
             with atomic_path(path) as tmp:
                 with open(tmp, "wb") as fh:

@@ -1,9 +1,12 @@
 """Headless renders of grasps: the hand's link meshes at a grasp's FK poses and the object mesh,
 drawn by pybullet's TinyRenderer in ``p.DIRECT`` (a software rasteriser: no display, no GPU).
 
-The hand is the union of its token links' own meshes (visuals, else collisions — the meshes the
-hands stage samples), placed by FK of the grasp (root pose, q); the object is the objects
-store's mesh. Colours are RGBA in [0, 1]. The camera looks at the centre of the scene from a
+The hand is its token links' own meshes (visuals, else collisions — the meshes the hands stage
+samples), placed by FK of the grasp (root pose, q), one pybullet visual shape each; the object is
+the objects store's mesh. Every mesh handed to pybullet is simplified to at most
+:data:`DISPLAY_FACES` faces first (quadric decimation, :mod:`pipeline.geometry.simplify`):
+pybullet refuses a visual shape over 131,072 vertices, dense CAD hands and scans exceed that,
+and a 240-pixel render shows no finer detail. Colours are RGBA in [0, 1]. The camera looks at the centre of the scene from a
 fixed direction at a distance that fits the scene's bounding sphere.
 """
 
@@ -16,12 +19,12 @@ import numpy as np
 import torch
 import trimesh
 
+from pipeline.geometry.simplify import DISPLAY_FACES, simplify
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.links import MeshCache, link_mesh
 from pipeline.hands.mesh_paths import MeshResolver
 from pipeline.hands.model import HandModel
 
-MAX_FACES = 40_000            # per mesh handed to pybullet (larger meshes are thinned)
 GREY = (0.62, 0.64, 0.68, 1.0)
 GREEN = (0.35, 0.72, 0.42, 1.0)        # annotation-free hands (the paper's Fig. 3)
 OBJECT = (0.85, 0.62, 0.38, 1.0)
@@ -29,21 +32,29 @@ OBJECT = (0.85, 0.62, 0.38, 1.0)
 
 @dataclass(frozen=True)
 class HandMeshes:
-    """Each token link's mesh in its link frame (None for links without geometry)."""
+    """Each token link's mesh in its link frame, simplified for display to at most
+    :data:`DISPLAY_FACES` faces (None for links without geometry)."""
 
     meshes: list[trimesh.Trimesh | None]
 
 
 def hand_meshes(hand: HandModel) -> HandMeshes:
-    """The token links' meshes of a loaded hand (its URDF folder), link frame, metres."""
+    """The token links' display meshes of a loaded hand (its URDF folder), link frame, metres."""
     cache = MeshCache(MeshResolver(hand.source.hand_dir, hand.source.urdf_path))
     links = {link.name: link for link in hand.robot.links}
-    return HandMeshes([link_mesh(links[n], cache) for n in hand.token_links])
+    meshes = [link_mesh(links[n], cache) for n in hand.token_links]
+    return HandMeshes([None if m is None else display_mesh(m) for m in meshes])
+
+
+def display_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """``mesh`` as rendered: at most :data:`DISPLAY_FACES` faces (unchanged when lighter)."""
+    return simplify(mesh, DISPLAY_FACES)
 
 
 def posed_hand(meshes: HandMeshes, kin: HandKinematics, q: np.ndarray, root_pose: np.ndarray
-               ) -> trimesh.Trimesh:
-    """One mesh of the hand at a grasp: q (J,) canonical order, root_pose (4, 4) object frame."""
+               ) -> list[trimesh.Trimesh]:
+    """The hand's link meshes at a grasp, object frame (one per link with geometry): q (J,)
+    canonical order, root_pose (4, 4) object frame."""
     with torch.no_grad():
         T = kin.link_poses(torch.as_tensor(q, dtype=kin.dtype)[None],
                            torch.as_tensor(root_pose, dtype=kin.dtype)[None])[0].double().numpy()
@@ -53,15 +64,7 @@ def posed_hand(meshes: HandMeshes, kin: HandKinematics, q: np.ndarray, root_pose
             mm = m.copy()
             mm.apply_transform(Tl)
             parts.append(mm)
-    return trimesh.util.concatenate(parts)
-
-
-def _thin(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """At most MAX_FACES faces (every k-th face of a larger mesh: a render, not a model)."""
-    if len(mesh.faces) <= MAX_FACES:
-        return mesh
-    keep = np.arange(0, len(mesh.faces), int(np.ceil(len(mesh.faces) / MAX_FACES)))
-    return trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+    return parts
 
 
 def render_scene(parts: list[tuple[trimesh.Trimesh, tuple[float, float, float, float]]], *,
@@ -70,7 +73,8 @@ def render_scene(parts: list[tuple[trimesh.Trimesh, tuple[float, float, float, f
     """(size, size, 3) uint8 image of the meshes (each with its RGBA colour), object frame.
 
     The camera is on ``direction`` from the scene's centre, at a distance that fits its
-    bounding sphere in a 40° field of view; z is up.
+    bounding sphere in a 40° field of view; z is up. Meshes over :data:`DISPLAY_FACES` faces
+    are simplified first (pass :func:`display_mesh` results to do that once per mesh).
     """
     import pybullet as p
 
@@ -83,7 +87,7 @@ def render_scene(parts: list[tuple[trimesh.Trimesh, tuple[float, float, float, f
         center = (pts.min(0) + pts.max(0)) / 2
         radius = float(np.linalg.norm(pts - center, axis=1).max())
         for mesh, rgba in parts:
-            m = _thin(mesh)
+            m = display_mesh(mesh)
             vs = p.createVisualShape(p.GEOM_MESH, vertices=m.vertices.tolist(),
                                      indices=m.faces.ravel().astype(int).tolist(),
                                      rgbaColor=list(rgba), physicsClientId=c)
