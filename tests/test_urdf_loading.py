@@ -564,6 +564,41 @@ def test_error_limit_lower_above_upper(tmp_path):
     _assert_line(err, urdf, 7)
 
 
+_JOINT_TEXT = ('<?xml version="1.0"?>\n<robot name="t">\n'
+               + link("base", visual(box())) + "\n"
+               + '<link name="l1"><inertial><mass value="{mass}"/>'
+               + '<inertia ixx="{ixx}" ixy="0" ixz="0" iyy="1e-6" iyz="0" izz="1e-6"/></inertial>'
+               + visual(box()) + "</link>\n"
+               + '<joint name="j1" type="revolute">\n'                        # line 5
+               + '  <origin xyz="{xyz}" rpy="{rpy}"/>\n'                      # line 6
+               + '  <parent link="base"/><child link="l1"/><axis xyz="{axis}"/>\n'  # line 7
+               + '  <limit lower="{lower}" upper="1.0" effort="1" velocity="1"/>\n'  # line 8
+               + '</joint>\n</robot>\n')
+_GOOD = {"mass": "0.1", "ixx": "1e-6", "xyz": "0 0 0.01", "rpy": "0 0 0", "axis": "0 0 1",
+         "lower": "-1.0"}
+
+
+@pytest.mark.parametrize("field, value, line", [
+    ("axis", "inf 0 1", 7), ("axis", "nan 0 1", 7), ("axis", "1e999 0 0", 7),
+    ("axis", "0 0 0", 5), ("axis", "1e-320 0 0", 5),
+    ("xyz", "0 nan 0", 6), ("rpy", "inf 0 0", 6), ("lower", "-inf", 8),
+    ("mass", "nan", 4), ("ixx", "inf", 4)])
+def test_error_non_finite_numbers_and_zero_axis(tmp_path, field, value, line):
+    err, urdf = _load_error(tmp_path, _JOINT_TEXT.format(**{**_GOOD, field: value}))
+    _assert_line(err, urdf, line)
+
+
+def test_huge_axis_components_normalise_instead_of_overflowing(tmp_path):
+    """|(1e200, 1e200, 0)| overflows to inf: the axis loaded as (0, 0, 0) / NaN, silently."""
+    folder = write_hand_dir(tmp_path / "h", _JOINT_TEXT.format(**{**_GOOD, "axis": "1e200 1e200 0"}),
+                            urdf_name="h.urdf")
+    hand = load_hand(folder)
+    j = next(j for j in hand.robot.joints if j.name == "j1")
+    np.testing.assert_allclose(j.axis, [2 ** -0.5, 2 ** -0.5, 0.0], atol=1e-15)
+    rec = compute_hand_record(hand, n_points=8)
+    assert np.isfinite(rec.link_points).all()
+
+
 def test_error_unknown_joint_type(tmp_path):
     els = simple_elements()
     els[3] = els[3].replace('type="revolute"', 'type="hinge"')
