@@ -428,3 +428,29 @@ def test_config_is_frozen_and_defaults_are_somos():
             cfg.parameter_tolerance) == (64, 1e-5, 1e-4, 1e-6)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.max_iterations = 3  # type: ignore[misc]
+
+
+def test_a_failed_factorisation_is_not_convergence(monkeypatch):
+    """A step whose Cholesky factorisation fails takes no step (δ = 0, so no change): that
+    must not meet the stopping rule. With every factorisation failing, no problem converges
+    and each runs its whole budget with its start unchanged."""
+    kin = generated_kin("gen_three_finger")
+    target, _, _ = prior_targets(kin, 4, seed=3, noise=False)
+    cfg = IKConfig(max_iterations=7)
+    real = torch.linalg.cholesky_ex
+
+    def failing(M, *a, **k):
+        L, info = real(M, *a, **k)
+        return L, torch.ones_like(info)
+
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", failing)
+    res = solve_ik(kin, target, config=cfg)
+    one = solve_ik(kin, target, config=dataclasses.replace(cfg, max_iterations=1))
+    monkeypatch.undo()
+    assert not res.converged.any()
+    assert (res.iterations == cfg.max_iterations).all()
+    # no step was ever taken: after 7 failed steps the state is the one after 1
+    torch.testing.assert_close(res.q, one.q, rtol=0, atol=0)
+    torch.testing.assert_close(res.root_pose, one.root_pose, rtol=0, atol=0)
+    # with working factorisations the same problems converge
+    assert solve_ik(kin, target, config=IKConfig()).converged.all()

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pyarrow as pa
 
+from pipeline.core.errors import SchemaError
 from pipeline.grasps.table import q_matrix
 
 
@@ -62,6 +63,15 @@ def _col(table: pa.Table, name: str, default: float = np.nan) -> np.ndarray:
     return np.full(table.num_rows, default)
 
 
+def _required(table: pa.Table, name: str) -> np.ndarray:
+    """A column the figures cannot do without (SchemaError when absent: a missing verdict
+    must not read as a success)."""
+    if name not in table.column_names:
+        raise SchemaError(f"the grasps table has no {name!r} column",
+                          fix="evaluate grasps that went through IK and the stability test")
+    return np.asarray(table.column(name).to_numpy(zero_copy_only=False))
+
+
 def diversity(q: np.ndarray, joint_types: list[str], dof: list[int]) -> tuple[float, float]:
     """q (n, J) successful grasps → (mean std of the independent revolute joints, rad; of the
     prismatic ones, m). NaN with fewer than 2 grasps or no such joint."""
@@ -80,8 +90,8 @@ def group_metrics(table: pa.Table, joint_types: list[str], dof: list[int],
     """The figures of the grasps in ``table`` (one hand), see the module docstring.
     ``seconds`` (n,) per grasp; default: the sampler's ``sample_seconds + ik_seconds``."""
     n = table.num_rows
-    stable = _col(table, "stable", False).astype(bool)
-    converged = _col(table, "ik_converged", True).astype(bool)
+    stable = _required(table, "stable").astype(bool)
+    converged = _required(table, "ik_converged").astype(bool)
     ok = stable & converged
     pf = int((~converged).sum())
     df = int((converged & ~stable).sum())

@@ -222,6 +222,9 @@ def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule]
                                    out_path=work_dir / f"{cond.key}.parquet", workers=workers,
                                    simulator=simulator)
         grasps[cond.key] = filtered
+        if cond.model == "":                  # synthesis has no IK: every grasp is its own q
+            filtered = filtered.append_column("ik_converged",
+                                              pa.array(np.ones(filtered.num_rows, bool)))
         rows += rows_of(filtered, chosen, cond, per_grasp)
         seconds[cond.key] = time.perf_counter() - t0
         if on_condition is not None:

@@ -665,7 +665,7 @@ def _lm_step(kin: HandKinematics, h: _HandTerms, cfg: IKConfig, s: _State, tg: _
             | (taken.norm(dim=1) < (x_norm + tol) * tol))
     if step >= cfg.gradient_tolerance_start:
         done |= (la.Jtr * free).abs().amax(1) < cfg.gradient_tolerance
-    done &= accept | (change == 0)
+    done &= ok & (accept | (change == 0))      # a failed factorisation took no step: not done
 
     keep = accept[:, None]
     s.R[a] = torch.where(keep[..., None], R_new, R)
