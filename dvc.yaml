@@ -161,15 +161,22 @@ stages:
 
   # The frozen shape encoder. Its corpus (pipeline/shape/corpus.py) comes from pybullet_data and
   # the project's generators only, never from data/hands: adding a hand does not retrain it.
+  # The corpus leaves out the evaluation objects and their near-duplicates (the encoder never
+  # sees a shape the model is judged on), so this stage depends on the split: the objects
+  # store (their meshes) and train.eval_objects / train.split_file.
   encoder:
     cmd: somo-data encoder pretrain
     deps:
+      - artifacts/objects.zarr
+      - pipeline/core/arrow_columns.py
       - pipeline/core/atomic.py
       - pipeline/core/devices.py
       - pipeline/core/errors.py
       - pipeline/core/params.py
       - pipeline/core/seeding.py
+      - pipeline/geometry/simplify.py
       - pipeline/geometry/winding.py
+      - pipeline/grasps/splits.py
       - pipeline/hands/folder.py
       - pipeline/hands/generator.py
       - pipeline/hands/kinematics.py
@@ -177,18 +184,32 @@ stages:
       - pipeline/hands/mesh_paths.py
       - pipeline/hands/model.py
       - pipeline/hands/urdf.py
+      - pipeline/objects/decomposition.py
+      - pipeline/objects/folder.py
       - pipeline/objects/generator.py
+      - pipeline/objects/mesh.py
+      - pipeline/objects/record.py
+      - pipeline/objects/sdf.py
+      - pipeline/objects/store.py
       - pipeline/shape/checkpoint.py
       - pipeline/shape/corpus.py
       - pipeline/shape/embedding.py
       - pipeline/shape/encoder.py
       - pipeline/shape/frames.py
       - pipeline/shape/pretraining.py
+      - pipeline/shape/similarity.py
+      - pipeline/store/zarr_groups.py
+      - schemas/core.py
+      - schemas/grasps.py
+      - schemas/objects.py
       - stages/common.py
       - stages/encoder.py
     params:
       - seed
       - encoder
+      - objects.store
+      - train.eval_objects
+      - train.split_file
     outs:
       - artifacts/encoder/encoder.safetensors
       - artifacts/encoder/encoder.json

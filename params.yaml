@@ -83,6 +83,7 @@ filter:
     object_damping: 0.0        # object linear/angular damping (free body, gravity off)
     max_displacement: 0.02     # m, stable if |end - start| <= this (D(R,O): 2 cm)
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)
+    max_penetration: 0.005     # m, a grasp starting deeper inside the object is never stable (D(R,O)'s depth check: 5 mm)
 
 encoder:                       # the frozen shape encoder (TripoSG VAE architecture), pretrained locally
   preset: tiny                 # tiny | small | triposg (the released architecture, 28.5 M encoder parameters)
@@ -125,10 +126,10 @@ train:                         # SOMO's denoiser (pipeline/somo/): GT path + mor
   resume_dir: .cache/train     # resume states of runs in progress (a killed run continues)
   grasps: artifacts/filter/grasps.parquet  # its stable rows are the GT path ("" = prior only)
   split_file: ""               # {"train": [...], "validate": [...]} by object id; "" = eval_objects
-  eval_objects:                # held out: never trained on, what sample / evaluate use
-    - somo+box_8cm
-    - somo+cylinder_12cm
-    - somo+torus_8cm
+  eval_objects:                # held out by shape: whole families the model (and the encoder's
+    - somo+torus_4cm           # corpus) never see at any size; `train` refuses an evaluation
+    - somo+torus_8cm           # object whose unit-ball shape is a near-duplicate of a training
+    - somo+torus_12cm          # object's (pipeline/shape/similarity.py)
     - pybullet+duck
     - pybullet+mug
   annotation_free: [gen_four_finger]   # no GT grasp of these hands is used: prior path only

@@ -47,12 +47,12 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.core.errors import InputError  # noqa: E402
 from pipeline.geometry.rotations import vec_to_pose  # noqa: E402
+from pipeline.grasps.splits import ObjectSplit  # noqa: E402
 from pipeline.hands.ik import IKConfig, solve_ik  # noqa: E402
 from pipeline.hands.kinematics import HandKinematics  # noqa: E402
 from pipeline.hands.store import read_hand  # noqa: E402
 from pipeline.somo.config import DiffusionConfig, SampleConfig, TrainConfig, preset  # noqa: E402
 from pipeline.somo.dataset import (  # noqa: E402
-    ObjectSplit,
     build_training_set,
     condition_tokens,
     denormalise_poses,

@@ -4,7 +4,9 @@
 preset on a corpus that depends only on the installed packages and the project's code
 (``pipeline/shape/corpus.py``: pybullet_data's objects and robot link meshes, generated hands and
 objects), never on ``data/hands``: adding a hand does not retrain the encoder, it only embeds
-the new hand's links. It writes the checkpoint (encoder + decoder, config and digests in its
+the new hand's links. The evaluation objects (``train.eval_objects`` or the split file's
+``validate`` list, meshes from the objects store) and every corpus shape that is a near-duplicate
+of one of them are left out, so the frozen encoder has never seen a shape the model is judged on. It writes the checkpoint (encoder + decoder, config and digests in its
 metadata) and a JSON report with the held-out reconstruction quality.
 
 ``encoder load PATH`` reads only the ``encoder.*``/``quant.*`` tensors of a TripoSG-layout
@@ -28,7 +30,9 @@ from tqdm import tqdm
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
-from pipeline.core.params import config_from_params, param, resolve_path
+from pipeline.core.params import config_from_params, param, resolve_path, string_list
+from pipeline.grasps.splits import split_objects
+from pipeline.objects.store import open_objects_store, read_object
 from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
 from pipeline.shape.encoder import PRESETS, ShapeVAE, count_parameters, preset
 from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
@@ -88,6 +92,13 @@ def pretrain_cmd(
     cache = param(params, "encoder.cache", Path, root=root)
     dev = pick_device(device or param(params, "encoder.device", str, root=root))
     progress = stderr_is_tty()
+    # the evaluation objects (and their near-duplicates) never enter the corpus
+    objects_store = param(params, "objects.store", Path, root=root)
+    split_s = param(params, "train.split_file", str, root=root)
+    split = split_objects(open_objects_store(objects_store),
+                          eval_objects=string_list(params, "train.eval_objects", root=root),
+                          split_file=root / split_s if split_s else None)
+    held_out = {o: read_object(objects_store, o).mesh() for o in split.evaluate}
 
     t0 = time.perf_counter()
     bar = tqdm(desc="corpus", unit="shape", disable=not progress, leave=False)
@@ -96,13 +107,16 @@ def pretrain_cmd(
         bar.total = n
         bar.update(1)
 
-    records = build_corpus(ccfg, cache, progress=on_shape)
+    records = build_corpus(ccfg, cache, progress=on_shape, held_out=held_out)
     bar.close()
     train, held = split_holdout(records, fraction=holdout, seed=pcfg.seed)
     t_corpus = time.perf_counter() - t0
     kinds = {k: sum(r.kind == k for r in records) for k in ("link", "object")}
+    excluded = records.report.excluded
     echo(f"encoder corpus: {len(records)} shapes ({kinds['link']} links, {kinds['object']} "
-         f"objects), {len(train)} train / {len(held)} held out, {t_corpus:.1f} s")
+         f"objects), {len(train)} train / {len(held)} held out, {t_corpus:.1f} s; "
+         f"{len(excluded)} candidates dropped as near-duplicates of the {len(held_out)} "
+         "evaluation objects")
 
     bar = tqdm(total=pcfg.steps, desc="pretrain", unit="step", disable=not progress,
                leave=False)
@@ -132,7 +146,8 @@ def pretrain_cmd(
         "encoder_digest": digest, "config": enc_cfg.to_dict(), "pretrain": pcfg.to_dict(),
         "corpus": {**ccfg.__dict__, "digest": meta["somo.corpus_digest"], "shapes": len(records),
                    "links": kinds["link"], "objects": kinds["object"], "train": len(train),
-                   "heldout": len(held)},
+                   "heldout": len(held), "evaluation_objects": list(split.evaluate),
+                   "excluded": [{"shape": n, "like": o, "distance": d} for n, o, d in excluded]},
         "encoder_parameters": count_parameters(model),
         "heldout": held_m, "train_subset": train_m, "heldout_untrained": init_m,
         "loss_first_50": sum(hist.loss[:50]) / max(1, len(hist.loss[:50])),

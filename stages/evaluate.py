@@ -32,10 +32,12 @@ from pipeline.evaluation.loo import leave_one_out
 from pipeline.evaluation.run import EvalHand, Row, conditions, evaluate, rows_table
 from pipeline.hands.ik import IKConfig
 from pipeline.hands.kinematics import HandKinematics
+from pipeline.objects.store import open_objects_store
 from pipeline.physics.pair_assets import PhysicsAssets
 from pipeline.physics.stability import SIMULATORS, Protocol
 from pipeline.somo.checkpoint import check_compatible, load_model
 from pipeline.somo.config import SampleConfig
+from pipeline.somo.heldout import check_held_out
 from pipeline.somo.inputs import load_sampling_inputs
 from pipeline.somo.schedule import DDPMSchedule
 from pipeline.synthesis.optimize import SynthesisConfig
@@ -49,6 +51,7 @@ def _summary(rows: list[Row], key: str) -> dict[str, dict]:
         if r.key == key and r.object_id == "all":
             m = r.metrics.to_dict()
             m.pop("seconds_per_grasp")
+            m.pop("cpu_seconds_per_grasp")
             out[r.hand] = {k: (None if isinstance(v, float) and math.isnan(v) else v)
                            for k, v in m.items()}
             out[r.hand]["annotation_free"] = r.annotation_free
@@ -121,12 +124,9 @@ def evaluate_model(
                                partial_view=max(view, -1))
     model, info, hand_names, object_ids = inp.model, inp.info, inp.hands, inp.objects
     stored, tokens, sets = inp.stored, inp.tokens, inp.sets
-    trained_on = sorted(set(object_ids) & set(info.meta.get("train_objects", [])))
-    if trained_on and not allow_train_objects:
-        raise InputError(f"object(s) {trained_on[:5]} are training objects of the checkpoint: "
-                         "their figures would not be an evaluation", path=ckpt,
-                         fix="choose held-out objects (train.eval_objects), or pass "
-                             "--allow-train-objects")
+    store_ids = open_objects_store(objects_store)
+    if not allow_train_objects:
+        check_held_out(info, ckpt, object_ids, objects_store, known=store_ids)
     for h in inp.unseen:
         warn(f"hand {h!r} was never seen by {ckpt.name}, not even in its prior path — "
              "fine-tune with train.init_from and the hand in the prior path")
@@ -143,6 +143,15 @@ def evaluate_model(
         np_model, np_info = load_model(root / noprior_s)
         check_compatible(np_info, root / noprior_s, link_latent=tokens[0].latent.shape[1],
                          encoder_digest=info.encoder_digest)
+        if not allow_train_objects:
+            check_held_out(np_info, root / noprior_s, object_ids, objects_store, known=store_ids)
+        saw = sorted(set(free) & set(np_info.lineage["gt_hands"]))
+        if saw:
+            raise InputError(f"the no-prior checkpoint saw GT grasps of {saw}, which the main "
+                             "model has as annotation-free: the ablation would not be one",
+                             path=root / noprior_s,
+                             fix="train it with the same train.annotation_free "
+                                 "(somo-data train --prior-weight 0)")
         models["noprior"], schedules["noprior"] = np_model, DDPMSchedule(np_info.diffusion)
         noprior_hands = free
     conds = conditions(main_guidance=sample_cfg.guidance, sweep=sweep,
@@ -176,6 +185,13 @@ def evaluate_model(
                "conditions": {c.key: _summary(rows, c.key) for c in conds}}
     _write_json(out / "metrics.json", metrics)
     timings = {"device": "cpu", "torch_threads": torch.get_num_threads(),
+               "cores": default_workers(), "workers": workers,
+               "eff_definition": "wall-clock seconds of each generator's whole run on these "
+                                 "cores per grasp (grasps of a run sum to its wall time); "
+                                 "cpu_seconds_per_grasp: CPU time of every thread and worker",
+               "cpu_seconds_per_grasp": {
+                   r.key + "/" + r.hand: r.metrics.cpu_seconds_per_grasp for r in rows
+                   if r.object_id == "all"},
                "condition_seconds": {k: round(v, 1) for k, v in seconds.items()},
                "seconds_per_grasp": {
                    r.key + "/" + r.hand: r.metrics.seconds_per_grasp for r in rows
@@ -192,14 +208,15 @@ def evaluate_model(
                          and r.condition in ("full", "guidance")), key=lambda r: r.guidance):
             lines.append(f"{r.guidance},{r.hand},{r.metrics.success_rate}")
         tmp.write_text("\n".join(lines) + "\n")
-    echo(f"  {'hand':<24} {'Suc. %':>7} {'Div.':>6} {'PF':>4} {'DF':>4} {'s/grasp':>8}  "
-         f"({main})")
+    echo(f"  {'hand':<24} {'Suc. %':>7} {'Div.':>6} {'PF':>4} {'DF':>4} {'s/grasp':>8} "
+         f"{'CPU-s':>7}  ({main}; Eff. = wall s per grasp on {default_workers()} cores)")
     for r in rows:
-        if r.key == main and r.object_id == "all":
+        if r.key in (main, "synthesis") and r.object_id == "all":
             m = r.metrics
             tag = "  annotation-free" if r.annotation_free else ""
+            tag += "  synthesis" if r.key == "synthesis" else ""
             echo(f"  {r.hand:<24} {m.success_rate:7.1f} {m.diversity:6.3f} {m.pf:4d} {m.df:4d} "
-                 f"{m.seconds_per_grasp:8.3f}{tag}")
+                 f"{m.seconds_per_grasp:8.3f} {m.cpu_seconds_per_grasp:7.3f}{tag}")
     echo(f"  → {out} ({time.perf_counter() - t0:.0f} s)")
 
 

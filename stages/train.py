@@ -24,17 +24,20 @@ from tqdm import tqdm
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
-from pipeline.core.errors import ParamsError
+from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import config_from_params, param, string_list
 from pipeline.core.paths import relative_to_root
+from pipeline.grasps.splits import split_objects
 from pipeline.hands.store import read_hand
 from pipeline.objects.store import open_objects_store
 from pipeline.somo.checkpoint import check_compatible, load_model, save_model
 from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
-from pipeline.somo.dataset import build_training_set, split_objects
+from pipeline.somo.dataset import build_training_set
 from pipeline.somo.denoiser import count_parameters
+from pipeline.somo.heldout import check_split_shapes
+from pipeline.somo.lineage import is_annotation_free, run_lineage
 from pipeline.somo.train import LOG_COLUMNS, train
-from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
+from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
 
@@ -70,6 +73,8 @@ def train_model(
     split = split_objects(open_objects_store(objects_store),
                           eval_objects=string_list(params, "train.eval_objects", root=root),
                           split_file=root / split_s if split_s else None)
+    check_split_shapes(split, objects_store,
+                       where=root / split_s if split_s else root / "params.yaml")
     annotation_free = string_list(params, "train.annotation_free", root=root)
     prior_hands = string_list(params, "train.prior_hands", root=root, allow_null=True)
     over = {"seed": param(params, "seed", int, root=root)}
@@ -88,13 +93,21 @@ def train_model(
                               prior_dir=prior_dir, split=split, annotation_free=annotation_free,
                               prior_hands=prior_hands)
     encoder_digest = data.sources["encoder_digest"]
-    init_weights = None
+    init_weights, parent_lineage = None, None
     if init_path is not None:
         base, info = load_model(init_path)
         check_compatible(info, init_path, link_latent=data.hands[0].latent.shape[1],
                          encoder_digest=encoder_digest)
+        seen = sorted(set(split.evaluate) & set(info.lineage["train_objects"]))
+        if seen:
+            raise InputError(f"evaluation object(s) {seen[:5]} were training objects of this "
+                             "checkpoint or one it descends from: the fine-tune could not be "
+                             "evaluated on them", path=init_path,
+                             fix="fine-tune from a checkpoint that held them out, or choose "
+                                 "other train.eval_objects")
         model_cfg, diffusion = info.denoiser, info.diffusion
         init_weights = base.state_dict()
+        parent_lineage = info.lineage
     else:
         try:
             model_cfg = preset(param(params, "train.preset", str, root=root),
@@ -135,12 +148,18 @@ def train_model(
     if result.resumed_from:
         echo(f"  resumed at step {result.resumed_from} ({resume.name})")
 
+    lineage = run_lineage(split.train, [h for h, c in counts.items() if c["gt"] > 0],
+                          parent_lineage, init_digest)
     hands_meta = {}
     for i, h in enumerate(data.hands):
         sh = read_hand(hands_store, h.name)
+        free = is_annotation_free(h.name, annotation_free, lineage)
+        if h.name in annotation_free and not free:
+            warn(f"hand {h.name!r} is listed in train.annotation_free but "
+                 f"{init_path.name if init_path else 'this run'} or a checkpoint it descends "
+                 "from saw its GT grasps: it is not labelled annotation-free")
         hands_meta[h.name] = {"links": list(h.link_names), "gt": counts[h.name]["gt"],
-                              "prior": counts[h.name]["prior"] > 0,
-                              "annotation_free": h.name in annotation_free,
+                              "prior": counts[h.name]["prior"] > 0, "annotation_free": free,
                               "content_hash": sh.attrs["content_hash"]}
     hist = result.history
     tail = hist[-min(len(hist), 100):]
@@ -150,6 +169,7 @@ def train_model(
             "encoder_digest": encoder_digest, "data_digest": data.digest(),
             "sources": data.sources, "train_objects": list(split.train),
             "eval_objects": list(split.evaluate), "annotation_free": annotation_free,
+            "lineage": lineage,
             "init_from": relative_to_root(init_path, root) if init_path else None,
             "steps_per_epoch": result.steps_per_epoch, "device": dev.type}
     save_model(dst, result.model, diffusion, meta)

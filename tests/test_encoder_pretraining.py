@@ -1,6 +1,5 @@
-"""Local pretraining of the shape encoder: its loss falls, it reconstructs held-out shapes far
-better than the untrained model, and its link-embedding space puts fingertips of different real
-hands together.
+"""Local pretraining of the shape encoder: its loss falls and it reconstructs held-out shapes far
+better than the untrained model; the link-neighbour figures have known answers.
 
 A short run of the real trainer on a small real corpus (pybullet_data meshes, generated hands and
 objects; ``pipeline/shape/corpus.py``). What is asserted holds on any machine: a short CPU run's
@@ -8,20 +7,21 @@ exact figures differ between machines (multi-threaded float kernels), and its ma
 fair baseline — the same decoder trained with the same budget on a frozen random encoder — is
 too small to assert (measured on two machines: IoU 0.39 vs 0.30 and 0.30 vs 0.33). That
 comparison, over several seeds, is ``python bench/encoder.py``; the default run's figures are in
-artifacts/encoder/encoder.json.
+artifacts/encoder/encoder.json. So is the fingertip-neighbour figure on the hands of ../shared:
+it was asserted here against chance (83 % vs 23 %), but a *random* frozen encoder reaches 79 %,
+so the test could not fail for an encoder that learned nothing; ``bench/encoder.py`` reports
+pretrained against random side by side.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
-from pipeline.hands.model import load_hand
-from pipeline.hands.record import compute_hand_record
 from pipeline.shape.corpus import CorpusConfig, build_corpus, split_holdout
-from pipeline.shape.embedding import link_tokens
 from pipeline.shape.encoder import ShapeVAE, preset
-from pipeline.shape.evaluation import link_roles, tip_palm_separation
+from pipeline.shape.evaluation import tip_palm_separation
 from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 
 HANDS = ["allegro", "barrett", "shadow", "cmap_allegro", "cmap_barrett", "cmap_ezgripper",
@@ -64,24 +64,28 @@ def test_pretraining_learns_held_out_shapes(corpus, trained):
     assert ours["iou_uniform"] > init["iou_uniform"] + 0.1
 
 
-def _hand_latents(model: ShapeVAE, shared_hand) -> tuple[dict, dict]:
-    latents, roles = {}, {}
-    for name in HANDS:
-        hand = load_hand(shared_hand(name))
-        rec = compute_hand_record(hand, n_points=512, seed=0)
-        latents[name] = link_tokens(model, rec.link_points, num_tokens=64).latent
-        roles[name] = link_roles(hand)
-    return latents, roles
-
-
-@pytest.mark.shared
-def test_fingertips_of_different_hands_are_neighbours(trained, shared_hand):
-    model, _ = trained
-    latents, roles = _hand_latents(model, shared_hand)
-    r = tip_palm_separation(latents, roles)
-    print(r)
-    assert r.n_hands == len(HANDS) and r.n_tips >= 20
-    # the nearest link among all other hands' links is a fingertip far more often than by chance
-    # (measured 83 % vs 23 % chance; tip_closer, the stricter per-hand-pair test against the
-    # palm, was 53 %: fingertips of different hands differ more than palms do — reported)
-    assert r.nn_tip > r.chance_nn_tip + 0.3
+def test_tip_palm_separation_known_answers():
+    """The link-neighbour figures of ``bench/encoder.py`` on latents built by hand. Three hands;
+    tokens 0 = palm, the others fingertips. In ``clustered`` every fingertip points along e1
+    (± a little) and every palm along e2: each fingertip's nearest foreign link is a fingertip,
+    and a foreign fingertip is closer than the foreign palm. In ``swapped`` the fingertips point
+    along the palms' direction of the other hands and vice versa: never."""
+    e1, e2 = np.eye(4)[0], np.eye(4)[1]
+    roles = {"a": ([1, 2], 0), "b": ([1, 2, 3], 0), "c": ([1], 0)}
+    clustered = {h: np.stack([e2] + [e1 + 0.01 * (i + 1) * np.eye(4)[2] for i in range(len(t))])
+                 for h, (t, _) in roles.items()}
+    r = tip_palm_separation(clustered, roles)
+    assert (r.n_hands, r.n_tips) == (3, 6)
+    assert r.nn_tip == 1.0 and r.tip_closer == 1.0
+    # chance: fingertips / links of the other hands, per fingertip: a (b, c: 4 of 6), b (a, c:
+    # 3 of 5), c (a, b: 5 of 7) → mean over the 6 fingertips
+    want = (2 * 4 / 6 + 3 * 3 / 5 + 1 * 5 / 7) / 6
+    assert r.chance_nn_tip == pytest.approx(want)
+    assert r.mean_tip_tip == pytest.approx(0.0, abs=1e-3) and r.mean_tip_palm == pytest.approx(1.0)
+    # rotated: hand a's fingertips along e1 and palm e2, b's along e2 / e3, c's along e3 / e1:
+    # every fingertip lies on another hand's palm direction and is orthogonal to the rest
+    e3 = np.eye(4)[2]
+    rotated = {"a": np.stack([e2, e1, e1]), "b": np.stack([e3, e2, e2, e2]),
+               "c": np.stack([e1, e3])}
+    r = tip_palm_separation(rotated, roles)
+    assert r.tip_closer == 0.0 and r.nn_tip == 0.0

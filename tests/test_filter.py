@@ -146,12 +146,9 @@ def test_physics_sanity(in_project, simulator):
     assert a.num_rows == 4
     assert a.column("simulator").to_pylist() == [simulator_name(simulator)] * 4
     stable = a.column("stable").to_pylist()
-    # a start 1.5 cm inside the box is no grasp: pybullet ejects the box; in MuJoCo's soft
-    # contacts whether it is squeezed out depends on the contact parameters (the penetration
-    # column below is what flags it in either engine)
-    assert stable[:3] == [True, False, False]
-    if simulator == "pybullet":
-        assert stable[3] is False
+    # a start 1.5 cm inside the box is no grasp in either engine (pybullet ejects the box;
+    # MuJoCo's soft contacts can hold it between the pads: the penetration rule refuses it)
+    assert stable == [True, False, False, False]
     assert a.column("sim_status").to_pylist() == ["ok"] * 4
     disp = np.array(a.column("displacement").to_pylist())
     assert disp[0] < 0.002 and disp[1] > 0.1 and disp[2] > 0.1

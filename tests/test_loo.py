@@ -38,11 +38,15 @@ def test_each_hand_free_vs_supervised():
     rows = {r["hand"]: r for r in leave_one_out(exp_show())}
     assert rows["a"]["free"] == 30.0 and rows["a"]["free_runs"] == ["loo-a"]
     assert rows["b"]["free"] == 10.0
-    # supervised: the mean over every run where the hand had GT (workspace, main, the other loo)
-    assert rows["a"]["supervised"] == pytest.approx((60 + 60 + 55) / 3)
-    assert rows["c"]["free"] is None and rows["c"]["supervised"] == pytest.approx(49.5)
-    # d is annotation-free in the workspace's run only; supervised in the two experiments
-    assert rows["d"]["free"] == 20.0 and rows["d"]["supervised"] == pytest.approx(23.5)
+    # supervised: the workspace's run (the full model), not a mean with other hands' loo runs
+    # (a's figure there is 55 %, with b withheld) nor with the baseline revision
+    assert rows["a"]["supervised"] == 60.0 and rows["a"]["supervised_run"] == "workspace"
+    assert rows["b"]["supervised"] == 40.0
+    assert rows["c"]["free"] is None and rows["c"]["supervised"] == 50.0
+    # d is annotation-free in the workspace's run: no supervised figure, though the loo
+    # experiments supervised it (each withholding another hand)
+    assert rows["d"]["free"] == 20.0 and rows["d"]["supervised"] is None
+    assert rows["d"]["supervised_run"] is None
 
 
 def test_cli_writes_loo_json_and_refuses_a_file_without_experiments(tmp_path, monkeypatch):

@@ -316,3 +316,24 @@ def test_pybullet_meshes_weld_and_deduplicate():
     assert cube.content_hash != jenga.content_hash  # other diagonals
     sig = [signed_distance(probe_points(), m.mesh) for m in (cube, jenga)]
     assert np.abs(sig[0] - sig[1]).max() < NEAR_DUPLICATE_TOL
+
+
+def test_held_out_shapes_and_their_near_duplicates_never_enter_the_corpus(tmp_path: Path):
+    """A held-out mesh planted among the sources (the default torus, here re-tessellated and at
+    another size, as a user's object would be) is dropped with every copy of it: the 4/8/12 cm
+    tori and their anisotropic variants; nothing else is."""
+    torus = trimesh.creation.torus(major_radius=0.05, minor_radius=0.02, major_sections=96,
+                                   minor_sections=48)
+    cfg = dataclasses.replace(SMALL, n_random_objects=0, n_generated_hands=0)
+    full = build_corpus(cfg, tmp_path / "cache")
+    held = build_corpus(cfg, tmp_path / "cache",
+                        held_out={"user+torus": (torus.vertices, torus.faces)})
+    gone = {n for n, _, _ in held.report.excluded}
+    tori = {r.name for r in full if r.name.startswith("generated_object/torus")}
+    copies = {n for n, _ in full.report.duplicates if n.startswith("generated_object/torus")}
+    assert tori and copies and gone == tori | copies       # every candidate torus, each size
+    assert {o for _, o, _ in held.report.excluded} == {"user+torus"}
+    assert all(d <= 0.05 for _, _, d in held.report.excluded)
+    assert {r.name for r in held} == {r.name for r in full} - tori
+    # the box frame catches the stretched variants the unit-ball frame alone would keep
+    assert any(n.endswith("/var0") for n in gone)

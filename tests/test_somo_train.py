@@ -10,6 +10,7 @@ depend on the encoder's training. What the model learns is measured by ``bench/s
 
 from __future__ import annotations
 
+import math
 import signal
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ import torch
 from cli import assert_ok, assert_one_error, in_project
 from processes import cli_process
 from safetensors.torch import load_file
+from scipy.spatial.transform import Rotation
 from somo_project import (
     BOX,
     CYL,
@@ -32,15 +34,16 @@ from somo_project import (
     somo_params,
 )
 
+from pipeline.grasps.splits import split_objects
 from pipeline.grasps.store import read_grasps
 from pipeline.hands.kinematics import HandKinematics
+from pipeline.hands.prior_store import read_prior
 from pipeline.hands.store import read_hand
 from pipeline.shape.embedding_store import read_object_embedding
 from pipeline.somo.dataset import (
     ROTATION_SCALE,
     build_training_set,
     draw_batch,
-    split_objects,
 )
 from schemas.grasps import SAMPLE_COLUMN_NAMES
 
@@ -109,6 +112,53 @@ def test_examples_are_normalised_by_the_conditioning_point_set(project):
     # prior examples sit at the origin, in units of s_ref
     pr = batch.pose[~gt]
     assert pr[..., :3].abs().max() < 0.5 / data.s_ref
+
+
+def test_batch_poses_are_eq1_of_the_grasps_and_their_token_sets(project):
+    """Every GT row of a batch is SOMO Eq. 1 of one stored grasp under one of its object's
+    token sets: t̃ = (t − c_O) / s_O with (c_O, s_O) of that point set (read from the embed
+    store), r̃ = r / π; every prior row is a prior sample's (t / s_ref, r / π). Worked out
+    here from FK of the grasps file and the embed store, not from the dataset's helpers."""
+    data = _data(project)
+    a = project / "artifacts"
+    sh = read_hand(a / "hands.zarr", JAW)
+    kin = HandKinematics(sh.kinematic_spec(), dtype=torch.float64)
+    table, _ = read_grasps(a / "filter" / "grasps.parquet")
+    table = table.filter(table.column("stable"))
+    L = len(sh.attrs["link_names"])
+    candidates = []
+    for i in range(table.num_rows):
+        row = table.slice(i, 1)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(row.column("root_quat").to_pylist()[0],
+                                       scalar_first=True).as_matrix()
+        T[:3, 3] = row.column("root_t").to_pylist()[0]
+        q = torch.tensor([row.column("q").to_pylist()[0]], dtype=torch.float64)
+        links = kin.link_poses(q, torch.as_tensor(T[None]), mimic=False)[0].numpy()
+        t = links[:, :3, 3]
+        r = Rotation.from_matrix(links[:, :3, :3]).as_rotvec()
+        emb = read_object_embedding(a / "embed" / "objects" /
+                                    f"{row.column('object')[0].as_py()}.zarr").arrays
+        centres = np.concatenate([emb["center"][None], emb["subset_center"]])
+        scales = np.concatenate([emb["scale"], emb["subset_scale"]])
+        for c, s_o in zip(centres, scales):
+            candidates.append(np.concatenate([(t - c) / s_o, r / math.pi], axis=1))
+    candidates = np.stack(candidates)                              # (grasps × sets, L, 6)
+    batch = draw_batch(data, 16, 16, torch.Generator().manual_seed(1), p_uncond=0.0)
+    gt = (batch.path == 0).numpy()
+    for pose, hand, m in zip(batch.pose[gt].numpy(), batch.hand[gt].numpy(),
+                             batch.link_mask[gt].numpy()):
+        assert data.hand_names[hand] == JAW and m.sum() == L
+        err = np.abs(candidates - pose[None, :L]).max(axis=(1, 2))
+        assert err.min() < 1e-5, err.min()
+    # the prior rows: a prior sample of their hand, at the origin, in units of s_ref
+    for pose, hand, m in zip(batch.pose[~gt].numpy(), batch.hand[~gt].numpy(),
+                             batch.link_mask[~gt].numpy()):
+        poses, _, _ = read_prior(a / "prior" / f"{data.hand_names[hand]}.zarr")
+        pp = np.asarray(poses, np.float64)
+        want = np.concatenate([pp[..., :3] / data.s_ref, pp[..., 3:] / math.pi], axis=-1)
+        n = int(m.sum())
+        assert np.abs(want - pose[None, :n]).max(axis=(1, 2)).min() < 1e-5
 
 
 # --------------------------------------------------------------------------- trainer

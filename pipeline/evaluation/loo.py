@@ -32,12 +32,16 @@ def runs(tree: Any) -> Iterator[tuple[str, dict, dict]]:
             yield from runs(v)
 
 
-def leave_one_out(tree: Any) -> list[dict]:
-    """Per hand: ``free`` (success % with the hand annotation-free, mean over such runs),
-    ``supervised`` (success % in runs where it had GT, mean), and the run names used."""
+def leave_one_out(tree: Any, reference: str = "workspace") -> list[dict]:
+    """Per hand: ``free`` (success % in the runs where the hand was annotation-free, mean over
+    them), ``supervised`` (its success % in the ``reference`` run — the workspace's: the full
+    model, every hand but the default annotation-free ones supervised — or None where the hand
+    is annotation-free there, or the reference is missing) and the run names used. Other runs
+    where the hand happened to be supervised (another hand's leave-one-out experiments) are not
+    mixed into ``supervised``: each withholds another hand, so none is the full model."""
     free: dict[str, list[float]] = {}
-    sup: dict[str, list[float]] = {}
     names: dict[str, list[str]] = {}
+    sup: dict[str, float] = {}
     seen = set()
     for name, params, metrics in runs(tree):
         key = (name, str(params.get("train", {}).get("annotation_free")))
@@ -49,13 +53,18 @@ def leave_one_out(tree: Any) -> list[dict]:
             rate = m.get("success_rate")
             if rate is None:
                 continue
-            (free if hand in withheld else sup).setdefault(hand, []).append(float(rate))
             if hand in withheld:
+                free.setdefault(hand, []).append(float(rate))
                 names.setdefault(hand, []).append(name)
+            elif name == reference:
+                sup[hand] = float(rate)
+    hands = set(free) | set(sup)
+    for _, _, metrics in runs(tree):
+        hands |= set(metrics.get("main") or {})
     out = []
-    for hand in sorted(set(free) | set(sup)):
-        f, s = free.get(hand), sup.get(hand)
+    for hand in sorted(hands):
+        f = free.get(hand)
         out.append({"hand": hand, "free": sum(f) / len(f) if f else None,
-                    "supervised": sum(s) / len(s) if s else None,
-                    "free_runs": names.get(hand, [])})
+                    "supervised": sup.get(hand), "supervised_run": reference if hand in sup
+                    else None, "free_runs": names.get(hand, [])})
     return out

@@ -12,8 +12,12 @@ left it, after the six pushes — D(R,O)'s and the paper's rule). Per (hand, obj
   (prismatic joints, in metres, are reported apart as ``diversity_m`` when the hand has them);
   per hand the successful grasps of all its evaluation objects are pooled (the paper's numbers,
   0.3–0.6, are of this kind). NaN with fewer than 2 successes;
-- **Eff.** seconds per grasp: sampling + IK (or the synthesis time, for the optimisation
-  baseline), as measured end to end at the batch size used;
+- **Eff.** seconds of wall clock per grasp, one definition for every generator (the model,
+  the synthesis baseline, any refinement): the generator's whole run on the evaluation's cores
+  (``evaluate.workers`` processes for synthesis, the sampler's threads for the model), split
+  among its grasps so that they sum to the run's wall time — a throughput, not one worker's
+  time; beside it **CPU-s** per grasp (every thread and worker of the run). Simulation is not
+  part of either. The core count is in ``timings.json``;
 - penetration of the input grasp (mean / max, mm, the filter's ``penetration``), and the IK
   residual (mean link error, mm and degrees).
 """
@@ -41,7 +45,8 @@ class GroupMetrics:
     pf_share: float              # PF / (PF + DF), % (NaN when both are 0)
     diversity: float             # rad, mean per-joint std over successful grasps (revolute)
     diversity_m: float           # m, the same over prismatic joints (NaN when none)
-    seconds_per_grasp: float
+    seconds_per_grasp: float     # wall clock of the generator's run per grasp (Eff.)
+    cpu_seconds_per_grasp: float  # CPU-seconds of the run per grasp
     penetration_mean_mm: float
     penetration_max_mm: float
     ik_error_mm: float
@@ -86,9 +91,11 @@ def diversity(q: np.ndarray, joint_types: list[str], dof: list[int]) -> tuple[fl
 
 
 def group_metrics(table: pa.Table, joint_types: list[str], dof: list[int],
-                  seconds: np.ndarray | None = None) -> GroupMetrics:
+                  seconds: np.ndarray | None = None, cpu_seconds: np.ndarray | None = None
+                  ) -> GroupMetrics:
     """The figures of the grasps in ``table`` (one hand), see the module docstring.
-    ``seconds`` (n,) per grasp; default: the sampler's ``sample_seconds + ik_seconds``."""
+    ``seconds`` (n,) wall seconds per grasp; default: the sampler's ``sample_seconds +
+    ik_seconds``. ``cpu_seconds`` (n,) CPU-seconds per grasp (default: unknown, NaN)."""
     n = table.num_rows
     stable = _required(table, "stable").astype(bool)
     converged = _required(table, "ik_converged").astype(bool)
@@ -105,6 +112,8 @@ def group_metrics(table: pa.Table, joint_types: list[str], dof: list[int],
         pf=pf, df=df, pf_share=100.0 * pf / (pf + df) if pf + df else float("nan"),
         diversity=div_r, diversity_m=div_m,
         seconds_per_grasp=_mean(secs),
+        cpu_seconds_per_grasp=_mean(np.full(n, np.nan) if cpu_seconds is None
+                                    else np.asarray(cpu_seconds, np.float64)),
         penetration_mean_mm=_mean(pen),
         penetration_max_mm=float(np.nanmax(pen)) if np.isfinite(pen).any() else float("nan"),
         ik_error_mm=_mean(_col(table, "ik_position_error_mean")),

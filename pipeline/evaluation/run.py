@@ -90,35 +90,60 @@ class EvalHand:
     annotation_free: bool
 
 
+@dataclass(frozen=True)
+class GrasperTime:
+    """Eff., one definition for every generator: ``wall`` (n,) seconds of wall clock per grasp
+    — the generator's whole run on the evaluation's cores, split among its grasps so that the
+    grasps of a run sum to its wall time — and ``cpu`` (n,) CPU-seconds per grasp (every
+    thread and worker process of the run), split the same way. Simulation is not included."""
+
+    wall: np.ndarray
+    cpu: np.ndarray
+
+
 def model_grasps(model: SomoDenoiser, schedule: DDPMSchedule, hands: list[EvalHand],
                  sets: list[ObjectTokenSets], cond: Condition, n: int, cfg: SampleConfig,
-                 ik: IKConfig, seed: int) -> pa.Table:
+                 ik: IKConfig, seed: int) -> tuple[pa.Table, GrasperTime]:
     """``n`` sampled grasps per hand × object under ``cond`` (a grasps table with the sampling
-    columns)."""
+    columns) and their :class:`GrasperTime`: the sampler's wall time per grasp
+    (``sample_seconds + ik_seconds``: the run's wall time split by thread time) and the
+    process's CPU time over the run, split in the same proportions."""
     cfg = replace(cfg, guidance=cond.guidance)
     objs = object_conditions(sets, cond.partial_view)
     pairs = [(i, j) for i in range(len(hands)) for j in range(len(objs))]
     gen = torch.Generator().manual_seed(digest_seed(seed, cond.key) & (2 ** 63 - 1))
+    c0 = time.process_time()
     res = sample_grasps(model, schedule, [h.tokens for h in hands], [h.kin for h in hands],
                         objs, pairs, n, cfg, ik, gen)
-    return samples_table(res, cfg, cond.partial_view, source=f"evaluate:{cond.key}")
+    cpu = time.process_time() - c0
+    table = samples_table(res, cfg, cond.partial_view, source=f"evaluate:{cond.key}")
+    wall = (table.column("sample_seconds").to_numpy().astype(np.float64)
+            + table.column("ik_seconds").to_numpy().astype(np.float64))
+    return table, GrasperTime(wall, wall * (cpu / max(wall.sum(), 1e-12)))
 
 
 def synthesis_grasps(hands: list[EvalHand], objects: list[str], n: int, *, hands_store: Path,
                      objects_store: Path, config: SynthesisConfig, seed: int, workers: int
-                     ) -> tuple[pa.Table, np.ndarray]:
-    """The optimisation baseline: ``n`` synthesised grasps per hand × object, and each grasp's
-    synthesis seconds (its pair's time shared equally)."""
+                     ) -> tuple[pa.Table, GrasperTime]:
+    """The optimisation baseline: ``n`` synthesised grasps per hand × object and their
+    :class:`GrasperTime`: the wall time of all the pairs (run ``workers`` at a time) split
+    among the pairs by their own worker time and within a pair equally; each pair's CPU time
+    shared by its grasps."""
     tasks = [PairTask(str(hands_store), str(objects_store), h.name, o, n, config,
                       pair_seed(seed, h.name, o), "cpu") for h in hands for o in objects]
+    t0 = time.perf_counter()
     results = run_pairs(tasks, min(workers, len(tasks)))
-    tables, secs = [], []
+    wall = time.perf_counter() - t0
+    busy = sum(r.seconds for r in results)
+    tables, walls, cpus = [], [], []
     for r in results:
+        k = max(1, len(r.result.q))
         tables.append(grasp_table(r.hand, r.object_id, r.result.root_pose, r.result.q,
                                   source="evaluate:synthesis", source_format="synth",
                                   version="evaluate", split="validate"))
-        secs.append(np.full(len(r.result.q), r.seconds / max(1, len(r.result.q))))
-    return pa.concat_tables(tables), np.concatenate(secs)
+        walls.append(np.full(len(r.result.q), wall * r.seconds / max(busy, 1e-12) / k))
+        cpus.append(np.full(len(r.result.q), r.cpu_seconds / k))
+    return pa.concat_tables(tables), GrasperTime(np.concatenate(walls), np.concatenate(cpus))
 
 
 def simulate_grasps(table: pa.Table, assets: PhysicsAssets, protocol: Protocol, *, out_path: Path,
@@ -149,8 +174,9 @@ class Row:
 
 
 def rows_of(filtered: pa.Table, hands: list[EvalHand], cond: Condition,
-            seconds: np.ndarray | None = None) -> list[Row]:
-    """Per (hand, object) and per hand (``object_id`` = ``all``) figures of one condition."""
+            times: GrasperTime | None = None) -> list[Row]:
+    """Per (hand, object) and per hand (``object_id`` = ``all``) figures of one condition;
+    ``times``: each row's :class:`GrasperTime` (filter output rows are in input order)."""
     out = []
     hand_col = np.asarray(filtered.column("hand").to_pylist())
     obj_col = np.asarray(filtered.column("object").to_pylist())
@@ -167,7 +193,8 @@ def rows_of(filtered: pa.Table, hands: list[EvalHand], cond: Condition,
             out.append(Row(h.name, o, cond.name, cond.key, cond.guidance, cond.partial_view,
                            h.annotation_free,
                            group_metrics(sub, types, dof,
-                                         None if seconds is None else seconds[idx])))
+                                         None if times is None else times.wall[idx],
+                                         None if times is None else times.cpu[idx])))
     return out
 
 
@@ -209,15 +236,14 @@ def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule]
         chosen = [h for h in hands if cond.hands is None or h.name in cond.hands]
         if not chosen:
             continue
-        per_grasp = None
         if cond.model == "":
-            table, per_grasp = synthesis_grasps(chosen, objects, n,
-                                                hands_store=assets.hands_store,
-                                                objects_store=assets.objects_store,
-                                                config=synthesis, seed=seed, workers=workers)
+            table, times = synthesis_grasps(chosen, objects, n,
+                                            hands_store=assets.hands_store,
+                                            objects_store=assets.objects_store,
+                                            config=synthesis, seed=seed, workers=workers)
         else:
-            table = model_grasps(models[cond.model], schedules[cond.model], chosen, sets, cond,
-                                 n, sample, ik, seed)
+            table, times = model_grasps(models[cond.model], schedules[cond.model], chosen, sets,
+                                        cond, n, sample, ik, seed)
         filtered = simulate_grasps(table, assets, protocol,
                                    out_path=work_dir / f"{cond.key}.parquet", workers=workers,
                                    simulator=simulator)
@@ -225,7 +251,7 @@ def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule]
         if cond.model == "":                  # synthesis has no IK: every grasp is its own q
             filtered = filtered.append_column("ik_converged",
                                               pa.array(np.ones(filtered.num_rows, bool)))
-        rows += rows_of(filtered, chosen, cond, per_grasp)
+        rows += rows_of(filtered, chosen, cond, times)
         seconds[cond.key] = time.perf_counter() - t0
         if on_condition is not None:
             on_condition(cond, seconds[cond.key])

@@ -1,8 +1,10 @@
-"""Split files: ``{"train": [...], "validate": [...]}`` lists of object names → object → split."""
+"""Split files (``{"train": [...], "validate": [...]}`` lists of object names → object → split)
+and the training / evaluation split of the objects store they define."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.core.errors import InputError
@@ -31,3 +33,38 @@ def read_split(path: Path) -> dict[str, str]:
                 raise InputError(f"object {o!r} is in both {out[o]!r} and {split!r}", path=path,
                                  fix="list every object in one split only")
     return out
+
+
+@dataclass(frozen=True)
+class ObjectSplit:
+    """Training and evaluation objects (object ids ``dataset+name``)."""
+
+    train: tuple[str, ...]
+    evaluate: tuple[str, ...]
+
+
+def split_objects(object_ids: list[str], *, eval_objects: list[str] | None = None,
+                  split_file: Path | None = None) -> ObjectSplit:
+    """Which objects train and which are held out for evaluation.
+
+    Either a split file (``{"train": [...], "validate": [...]}``, the grasps split format: its
+    ``validate`` objects evaluate, its ``train`` objects train, others are unused) or a list of
+    evaluation objects (every other object trains). Unknown ids are an InputError.
+    """
+    known = set(object_ids)
+    if split_file is not None:
+        split = read_split(split_file)
+        unknown = sorted(set(split) - known)
+        if unknown:
+            raise InputError(f"split objects {unknown[:5]} are not in the objects store",
+                             path=split_file, fix="list objects of artifacts/objects.parquet")
+        train = [o for o in object_ids if split.get(o) == "train"]
+        ev = [o for o in object_ids if split.get(o) == "validate"]
+    else:
+        ev = list(eval_objects or [])
+        unknown = sorted(set(ev) - known)
+        if unknown:
+            raise InputError(f"train.eval_objects {unknown[:5]} are not in the objects store",
+                             fix="list object ids of artifacts/objects.parquet")
+        train = [o for o in object_ids if o not in set(ev)]
+    return ObjectSplit(tuple(train), tuple(ev))

@@ -82,6 +82,11 @@ def open_objects_store(store: Path) -> list[str]:
 class StoredObject(StoredGroup):
     """One object read back from the store."""
 
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices (V, 3) float64 m, object frame; faces (F, 3) int64) of its mesh."""
+        return (np.asarray(self.arrays["mesh_vertices"][...], np.float64),
+                np.asarray(self.arrays["mesh_faces"][...], np.int64))
+
     def sdf(self, device: str = "cpu") -> SDFGrid:
         return SDFGrid.from_numpy(self.arrays["sdf"], np.asarray(self.attrs["sdf_origin"]),
                                   self.attrs["sdf_spacing"], device=device)

@@ -35,6 +35,12 @@ Protocol (``../shared/reference/stability_protocol.md``; every number is a field
    distance from the object's initial position (dataset mode also requires ≤ ``max_drift``), the
    settled joint vector and the root pose re-expressed in the final object frame (what
    CMapDataset_filtered stores).
+6. **Penetrating starts are no grasps.** A grasp whose hand starts deeper than
+   ``max_penetration`` inside the object (the ``penetration`` column: the deepest hand surface
+   sample in the object's SDF at the input pose) is never stable, whatever the engine makes of
+   it: pybullet ejects such an object, MuJoCo's soft contacts can hold it squeezed inside the
+   pads (a 1.5 cm-deep start passed MuJoCo's test). D(R,O)'s optional depth check uses 5 mm;
+   the stability protocol notes say to filter penetration before simulation and log it.
 
 Displacements are of the object's centre of mass (frame independent), in metres.
 """
@@ -86,6 +92,8 @@ class Protocol:
     object_damping: float = 0.0       # linear and angular damping of the object
     max_displacement: float = 0.02    # m, stable if end − start ≤ this
     max_drift: float = 0.05           # m, dataset mode: end − initial ≤ this as well
+    max_penetration: float = 0.005    # m, stable only if the input grasp is at most this deep
+                                      # inside the object (D(R,O)'s validate_depth threshold)
     early_exit: bool = True           # stop once the object has left the hand's reach for good
 
     def check(self) -> None:

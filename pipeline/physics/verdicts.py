@@ -19,8 +19,9 @@ def assemble(table: pa.Table, parts: list[pa.Table], protocol: Protocol, dataset
              simulator: str = "pybullet") -> pa.Table:
     """The input rows + the filter columns, in input order.
 
-    ``stable`` = simulated ok and displacement ≤ ``max_displacement`` (and, in dataset mode,
-    drift ≤ ``max_drift``); ``stable_per_direction`` = every push's displacement within it.
+    ``stable`` = simulated ok, penetration of the input grasp ≤ ``max_penetration`` and
+    displacement ≤ ``max_displacement`` (and, in dataset mode, drift ≤ ``max_drift``);
+    ``stable_per_direction`` = the same with every push's displacement within it.
     """
     res = pa.concat_tables(parts).sort_by("row")
     rows = res.column("row").to_numpy()
@@ -35,6 +36,7 @@ def assemble(table: pa.Table, parts: list[pa.Table], protocol: Protocol, dataset
     push = res.column("push_displacement").combine_chunks().flatten().to_numpy(
         zero_copy_only=False).reshape(-1, N_PUSHES)
     ok = np.asarray(res.column("sim_status").to_pylist()) == "ok"
+    ok &= res.column("penetration").to_numpy(zero_copy_only=False) <= protocol.max_penetration
     thr = protocol.max_displacement
     stable = ok & (disp <= thr)
     if dataset_mode:

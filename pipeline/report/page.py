@@ -102,14 +102,20 @@ def main_table(rows: pa.Table, main: str) -> str:
         s, npr = synth.get(r["hand"]), noprior.get(r["hand"])
         body.append([
             _hand_name(r), _fmt(r["success_rate"]), _fmt(r["diversity"], 3),
-            _fmt(r["seconds_per_grasp"], 3), str(r["pf"]), str(r["df"]), _fmt(r["pf_share"]),
+            _fmt(r["seconds_per_grasp"], 3), _fmt(r.get("cpu_seconds_per_grasp"), 3),
+            str(r["pf"]), str(r["df"]), _fmt(r["pf_share"]),
             _fmt(r["penetration_mean_mm"]), _fmt(r["ik_error_mm"], 2), _fmt(r["ik_error_deg"]),
-            _fmt(s["success_rate"]) if s else "–", _fmt(s["seconds_per_grasp"], 2) if s else "–",
+            _fmt(s["success_rate"]) if s else "–", _fmt(s["seconds_per_grasp"], 3) if s else "–",
+            _fmt(s.get("cpu_seconds_per_grasp"), 3) if s else "–",
             _fmt(npr["success_rate"]) if npr else "–"])
-    return _table(["hand", "Suc. %", "Div. rad", "Eff. s/grasp", "PF", "DF", "PF/(PF+DF) %",
-                   "penetration mm", "IK error mm", "IK error °", "synthesis Suc. %",
-                   "synthesis s/grasp", "no-prior Suc. %"], body,
-                  "Per hand, held-out objects (SOMO Table 2 / Table 4; Fig. 4's ablation)")
+    return _table(["hand", "Suc. %", "Div. rad", "Eff. s/grasp", "CPU-s/grasp", "PF", "DF",
+                   "PF/(PF+DF) %", "penetration mm", "IK error mm", "IK error °",
+                   "synthesis Suc. %", "synthesis s/grasp", "synthesis CPU-s/grasp",
+                   "no-prior Suc. %"], body,
+                  "Per hand, held-out objects (SOMO Table 2 / Table 4; Fig. 4's ablation). "
+                  "Eff. = wall-clock seconds of the generator's whole run on the evaluation's "
+                  "cores per grasp, the same for the model and the synthesis baseline; CPU-s "
+                  "= CPU time of all its threads and workers per grasp")
 
 
 def sweep_table(rows: pa.Table) -> str:

@@ -7,7 +7,9 @@ area-uniform surface samples and SDF-labelled query points. All lengths in a rec
 unit-ball units except :attr:`ShapeRecord.scale` (the mesh's own unit, usually m).
 
 Sources (:func:`build_corpus`), all pinned by installed packages or the project's code, never by
-``data/hands`` or ``data/objects`` (adding a hand does not change the corpus):
+``data/hands`` or ``data/objects`` (adding a hand does not change the corpus); the only input
+from the project's data is what to leave *out*: the held-out (evaluation) shapes and their
+near-duplicates (``held_out``, :mod:`pipeline.shape.similarity`):
 
 1. ``pybullet_data`` objects: the first ``n_random_objects`` of ``random_urdfs/NNN/NNN.obj``
    (sorted) and the named real meshes in :data:`PYBULLET_OBJECTS` (kind ``object``).
@@ -59,11 +61,10 @@ import os
 import tempfile
 import time
 import zipfile
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import igl
 import numpy as np
 import pybullet_data
 import trimesh
@@ -84,6 +85,14 @@ from pipeline.hands.mesh_paths import MeshResolver
 from pipeline.hands.model import load_hand
 from pipeline.objects.generator import default_objects
 from pipeline.shape.frames import unit_ball_frame
+from pipeline.shape.similarity import (
+    N_PROBES,
+    NEAR_DUPLICATE,
+    near_duplicates,
+    probe_points,
+    shape_signature,
+    signed_distance,
+)
 
 CORPUS_VERSION = 1  # bump when anything that changes a record's arrays changes
 KINDS = ("link", "object")
@@ -95,7 +104,6 @@ QUERY_FRACTIONS = (0.4, 0.5, 0.1)  # uniform, near-surface, on-surface
 QUERY_UNIFORM, QUERY_NEAR, QUERY_SURFACE = 0, 1, 2
 HAND_FACTOR_RANGE = (0.8, 1.25)  # generated hands: palm / radius / length factors
 OBJECT_FACTOR_RANGE = (0.5, 2.0)  # generated object variants: per-axis scale (log-uniform)
-N_PROBES = 512  # near-duplicate test: SDF at this many fixed points in [-1, 1]^3
 NEAR_DUPLICATE_TOL = 1e-5  # unit-ball units; float32 rounding of a mesh moves its SDF ~1e-7
 SIDE_OFFSET = 1e-3  # unit-ball units: where each side of a face is probed for buried faces
 
@@ -191,7 +199,8 @@ class CorpusReport:
     not be read or are degenerate. duplicates: (name, name of the kept record with the same
     content or, for near-duplicates, the same probe SDF). cache_hits / computed: records read
     from the cache / sampled now. not_watertight: kept records whose cleaned mesh is not
-    watertight. seconds: wall time.
+    watertight. seconds: wall time. excluded: (name, held-out shape, signature distance) of the
+    candidates dropped as near-duplicates of a held-out shape (see :func:`build_corpus`).
     """
 
     n_candidates: int
@@ -202,6 +211,7 @@ class CorpusReport:
     computed: int
     not_watertight: int
     seconds: float
+    excluded: tuple[tuple[str, str, float], ...] = ()
 
     @property
     def n_skipped(self) -> int:
@@ -356,26 +366,6 @@ def _from_canonical(v32: np.ndarray, faces: np.ndarray, center: np.ndarray, scal
 def shape_seed(seed: int, content_hash: str) -> int:
     """The per-shape random seed: a function of the base seed and the content only."""
     return digest_seed(seed, content_hash)
-
-
-def signed_distance(points: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    """(P,) float64 signed distance of ``points`` (P, 3) to ``mesh``, outside positive.
-
-    Same unit and frame as the mesh. Exact unsigned distance; inside iff the generalised
-    winding number satisfies ``|w| > 0.5`` (robust to holes and to the face orientation).
-    """
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-    f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
-    if len(p) == 0:
-        return np.zeros(0)
-    d2 = igl.point_mesh_squared_distance(p, v, f)[0]
-    return np.where(inside_mesh(v, f, p), -1.0, 1.0) * np.sqrt(np.maximum(d2, 0.0))
-
-
-def probe_points() -> np.ndarray:
-    """(N_PROBES, 3) float64 fixed points in [-1, 1]³ (the near-duplicate test's probes)."""
-    return np.random.default_rng(0x5EED).uniform(-1.0, 1.0, size=(N_PROBES, 3))
 
 
 def query_counts(n_queries: int) -> tuple[int, int, int]:
@@ -669,12 +659,40 @@ def _arrays(nm: NormalisedMesh, config: CorpusConfig, cache_dir: Path | None
     return arrays, False
 
 
+class _HeldOut:
+    """Signatures of the held-out shapes in both frames of :mod:`pipeline.shape.similarity`;
+    ``match(mesh)`` → (held-out name, distance) of the first within
+    :data:`~pipeline.shape.similarity.NEAR_DUPLICATE` in either frame, or None."""
+
+    def __init__(self, shapes: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        self.sigs = {frame: {n: shape_signature(v, f, frame) for n, (v, f) in shapes.items()}
+                     for frame in ("unit_ball", "box")}
+
+    def match(self, mesh: trimesh.Trimesh) -> tuple[str, float] | None:
+        best = None
+        for frame, refs in self.sigs.items():
+            if not refs:
+                continue
+            hits = near_duplicates({"c": shape_signature(mesh.vertices, mesh.faces, frame)},
+                                   refs, NEAR_DUPLICATE)
+            if hits and (best is None or hits[0][2] < best[1]):
+                best = (hits[0][1], hits[0][2])
+        return best
+
+
 def build_corpus(config: CorpusConfig, cache_dir: Path | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> Corpus:
+                 progress: Callable[[int, int], None] | None = None,
+                 held_out: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Corpus:
     """Build (or read from ``cache_dir``) every record of the corpus described by ``config``.
 
     Candidates are processed in source order (:data:`SOURCES`); unreadable and degenerate
     meshes are skipped and duplicates dropped (both listed in ``result.report``).
+    ``held_out``: name → (vertices (V, 3), faces (F, 3)) of shapes the encoder must never see
+    (the evaluation objects): a candidate whose signature is within
+    :data:`~pipeline.shape.similarity.NEAR_DUPLICATE` of one of them — in its unit-ball frame
+    (the same shape at any size) or its per-axis box frame (the same shape stretched along its
+    axes, e.g. the anisotropic variants of a default object) — is dropped and listed in
+    ``report.excluded``.
     ``progress(done, total)`` is called after each candidate. Cache files are keyed by
     (content hash, S, Q, per-shape seed, :data:`CORPUS_VERSION`) and written atomically; an
     unreadable or mis-shaped cache file is recomputed and replaced. The normalised meshes are
@@ -686,11 +704,13 @@ def build_corpus(config: CorpusConfig, cache_dir: Path | None = None,
     kept = dict.fromkeys(SOURCES, 0)
     skipped: list[tuple[str, str]] = []
     duplicates: list[tuple[str, str]] = []
+    excluded: list[tuple[str, str, float]] = []
     hits = 0
     cache = None if cache_dir is None else Path(cache_dir)
     with tempfile.TemporaryDirectory(prefix="shape_corpus_") as tmp:
         cands = _candidates(config, Path(tmp))
         dedup = _Deduplicator()
+        guard = _HeldOut(held_out) if held_out else None
         for i, c in enumerate(cands):
             try:
                 nm = _normalised(c.load(), cache)
@@ -698,7 +718,10 @@ def build_corpus(config: CorpusConfig, cache_dir: Path | None = None,
                 skipped.append((c.name, e.message()))
             else:
                 twin = dedup.twin(nm)
-                if twin is not None:
+                hit = guard.match(nm.mesh) if guard is not None and twin is None else None
+                if hit is not None:
+                    excluded.append((c.name, hit[0], round(hit[1], 6)))
+                elif twin is not None:
                     duplicates.append((c.name, twin))
                 else:
                     dedup.add(c.name, nm)
@@ -710,7 +733,7 @@ def build_corpus(config: CorpusConfig, cache_dir: Path | None = None,
                 progress(i + 1, len(cands))
     report = CorpusReport(len(cands), kept, tuple(skipped), tuple(duplicates), hits,
                           len(records) - hits, sum(not r.watertight for r in records),
-                          time.perf_counter() - t0)
+                          time.perf_counter() - t0, tuple(excluded))
     return Corpus(records, config, report)
 
 

@@ -27,9 +27,9 @@ from pipeline.core.atomic import atomic_path
 from pipeline.core.errors import InputError, SchemaError
 from pipeline.somo.config import DenoiserConfig, DiffusionConfig
 from pipeline.somo.denoiser import SomoDenoiser
+from schemas.model import FORMAT, parse_model_meta
 
-META_KEY = "somo.model"          # JSON: configs, hands, digests
-FORMAT = "somo-model/1"
+META_KEY = "somo.model"          # JSON: configs, hands, digests, lineage (schemas/model.py)
 
 
 # --------------------------------------------------------------------------- model checkpoint
@@ -45,8 +45,15 @@ class ModelInfo:
 
     @property
     def hands(self) -> dict[str, dict]:
-        """hand → {"links": [...], "gt": bool, "prior": bool, "content_hash": str}."""
+        """hand → {"links": [...], "gt": int, "prior": bool, "annotation_free": bool,
+        "content_hash": str} (schemas/model.py HAND_FIELDS)."""
         return self.meta["hands"]
+
+    @property
+    def lineage(self) -> dict[str, list[str]]:
+        """{"train_objects", "gt_hands", "checkpoints"}: over this run and every checkpoint it
+        descends from (schemas/model.py LINEAGE_FIELDS)."""
+        return self.meta["lineage"]
 
     @property
     def encoder_digest(self) -> str:
@@ -82,12 +89,16 @@ def read_model_info(path: Path) -> ModelInfo:
     if raw is None:
         raise SchemaError("not a SOMO model checkpoint (no somo.model metadata)", path=path,
                           fix="pass a checkpoint written by `somo-data train`")
-    meta = json.loads(raw)
-    if meta.get("format") != FORMAT:
-        raise SchemaError(f"checkpoint format {meta.get('format')!r}, this somo-data reads "
-                          f"{FORMAT!r}", path=path, fix="retrain with `somo-data train`")
-    return ModelInfo(DenoiserConfig.from_dict(meta["denoiser"]),
-                     DiffusionConfig.from_dict(meta["diffusion"]), meta)
+    meta = parse_model_meta(raw, path)
+    configs = []
+    for key, cls in (("denoiser", DenoiserConfig), ("diffusion", DiffusionConfig)):
+        try:
+            configs.append(cls.from_dict(meta[key]))
+        except (InputError, TypeError, ValueError) as e:
+            what = e.what if isinstance(e, InputError) else str(e)
+            raise SchemaError(f"model metadata field {key} is not a {cls.__name__} ({what})"
+                              [:300], path=path, fix="retrain with `somo-data train`") from None
+    return ModelInfo(configs[0], configs[1], meta)
 
 
 def load_model(path: Path, device: torch.device | str = "cpu"
@@ -96,7 +107,12 @@ def load_model(path: Path, device: torch.device | str = "cpu"
     info = read_model_info(path)
     model = SomoDenoiser(info.denoiser)
     try:
-        model.load_state_dict(load_file(str(path)), strict=True)
+        weights = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise SchemaError(f"the weights cannot be read ({str(e)[:80]})", path=path,
+                          fix="the file is damaged: retrain or restore it") from None
+    try:
+        model.load_state_dict(weights, strict=True)
     except RuntimeError as e:
         raise SchemaError(f"weights do not fit the configuration it records "
                           f"({str(e).splitlines()[0][:100]})", path=path,

@@ -39,7 +39,7 @@ import torch
 
 from pipeline.core.errors import InputError, SchemaError
 from pipeline.geometry.rotations import pose_to_vec
-from pipeline.grasps.splits import read_split
+from pipeline.grasps.splits import ObjectSplit
 from pipeline.grasps.store import read_grasps
 from pipeline.grasps.table import pose_matrices, q_matrix
 from pipeline.hands.kinematics import HandKinematics
@@ -54,41 +54,6 @@ from pipeline.shape.embedding_store import (
 
 ROTATION_SCALE = math.pi        # r̃ = r / π: an axis-angle of angle π becomes a unit vector
 GT, PRIOR = 0, 1                # example paths
-
-
-@dataclass(frozen=True)
-class ObjectSplit:
-    """Training and evaluation objects (object ids ``dataset+name``)."""
-
-    train: tuple[str, ...]
-    evaluate: tuple[str, ...]
-
-
-def split_objects(object_ids: list[str], *, eval_objects: list[str] | None = None,
-                  split_file: Path | None = None) -> ObjectSplit:
-    """Which objects train and which are held out for evaluation.
-
-    Either a split file (``{"train": [...], "validate": [...]}``, the grasps split format: its
-    ``validate`` objects evaluate, its ``train`` objects train, others are unused) or a list of
-    evaluation objects (every other object trains). Unknown ids are an InputError.
-    """
-    known = set(object_ids)
-    if split_file is not None:
-        split = read_split(split_file)
-        unknown = sorted(set(split) - known)
-        if unknown:
-            raise InputError(f"split objects {unknown[:5]} are not in the objects store",
-                             path=split_file, fix="list objects of artifacts/objects.parquet")
-        train = [o for o in object_ids if split.get(o) == "train"]
-        ev = [o for o in object_ids if split.get(o) == "validate"]
-    else:
-        ev = list(eval_objects or [])
-        unknown = sorted(set(ev) - known)
-        if unknown:
-            raise InputError(f"train.eval_objects {unknown[:5]} are not in the objects store",
-                             fix="list object ids of artifacts/objects.parquet")
-        train = [o for o in object_ids if o not in set(ev)]
-    return ObjectSplit(tuple(train), tuple(ev))
 
 
 @dataclass(frozen=True)

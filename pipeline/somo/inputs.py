@@ -42,7 +42,9 @@ class SamplingInputs:
         return [h for h in self.hands if h not in self.info.hands]
 
     def annotation_free(self, hand: str) -> bool:
-        return bool(self.info.hands.get(hand, {}).get("annotation_free"))
+        """Labelled annotation-free by the checkpoint and in no GT of its lineage."""
+        return bool(self.info.hands.get(hand, {}).get("annotation_free")) and \
+            hand not in self.info.lineage["gt_hands"]
 
 
 def load_sampling_inputs(checkpoint: Path, *, hands_store: Path, objects_store: Path,

@@ -69,12 +69,14 @@ class PairTask:
 
 @dataclass(frozen=True)
 class PairResult:
-    """A finished pair: the optimiser's result (``root_pose``, ``q``, ``energy``) and its time."""
+    """A finished pair: the optimiser's result (``root_pose``, ``q``, ``energy``), its wall
+    seconds and its CPU seconds (the pair runs on one thread: ``time.thread_time``)."""
 
     hand: str
     object_id: str
     result: Any
     seconds: float
+    cpu_seconds: float = float("nan")
 
 
 _KINEMATICS: dict[tuple[str, str], HandKinematics] = {}
@@ -96,13 +98,14 @@ def _synthesise_pair(task: PairTask) -> PairResult:
         _KINEMATICS[key] = HandKinematics(sh.kinematic_spec(), device=task.device)
     kin = _KINEMATICS[key]
     obj = read_object(Path(task.objects_store), task.object_id)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.thread_time()
     if task.seeds is None:
         res = synthesize(kin, sh, obj, task.n, task.config, seed=task.seed, device=task.device)
     else:
         res = augment_from_seeds(kin, sh, obj, task.seeds[0], task.seeds[1], task.n,
                                  task.config, seed=task.seed, device=task.device)
-    return PairResult(task.hand, task.object_id, res, time.perf_counter() - t)
+    return PairResult(task.hand, task.object_id, res, time.perf_counter() - t,
+                      time.thread_time() - c)
 
 
 def pairs_key(tasks: list[PairTask]) -> str:
@@ -134,6 +137,7 @@ def result_table(r: PairResult) -> pa.Table:
     cols.update({f"energy.{k}": pa.array(v) for k, v in res.energy.items()})
     cols.update({f"init_energy.{k}": pa.array(v) for k, v in res.init_energy.items()})
     meta = {"hand": r.hand, "object": r.object_id, "seconds": repr(r.seconds),
+            "cpu_seconds": repr(r.cpu_seconds),
             "contact_shape": json.dumps(list(res.contact_index.shape))}
     return pa.table(cols).replace_schema_metadata({k: str(v) for k, v in meta.items()})
 
@@ -155,7 +159,8 @@ def result_from_table(t: pa.Table) -> PairResult:
                      if c.startswith("init_energy.")},
         contact_index=arr("contact_index").reshape(json.loads(meta["contact_shape"])),
         seed_index=t.column("seed_index").to_numpy())
-    return PairResult(meta["hand"], meta["object"], res, float(meta["seconds"]))
+    return PairResult(meta["hand"], meta["object"], res, float(meta["seconds"]),
+                      float(meta.get("cpu_seconds", "nan")))
 
 
 def _exit_with_parent(parent: int) -> None:
