@@ -21,35 +21,19 @@ from __future__ import annotations
 import time
 from dataclasses import fields
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
-import pyarrow as pa
 import typer
-from tqdm import tqdm
 
 from pipeline.core.devices import default_workers, pick_device
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.executors import ADDRESS_HELP, EXECUTORS, INSTALL_FIX, executor_choice
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.provenance import package_version
-from pipeline.grasps.store import read_grasps, write_grasps
-from pipeline.grasps.table import grasp_table, hand_meta, select_rows
-from pipeline.hands.store import read_hand, require_hands
-from pipeline.objects.store import require_objects
-from pipeline.store.resume_parts import ResumeFolder, parts_folder
-from pipeline.synthesis.optimize import SynthesisConfig
-from pipeline.synthesis.pairs import (
-    PairResult,
-    PairTask,
-    energy_columns,
-    pair_seed,
-    pairs_key,
-    run_pairs,
-    seed_grasps,
-    seeds_by_pair,
-)
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
+
+if TYPE_CHECKING:
+    from pipeline.synthesis.pairs import PairResult
 
 
 @reports_errors
@@ -79,6 +63,26 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
             address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
             ) -> None:
     """The augment stage (DVC): synthesise grasps (or grow a seed set) by energy optimisation."""
+    import numpy as np
+    import pyarrow as pa
+    from tqdm import tqdm
+
+    from pipeline.grasps.store import read_grasps, write_grasps
+    from pipeline.grasps.table import grasp_table, hand_meta, select_rows
+    from pipeline.hands.store import read_hand, require_hands
+    from pipeline.objects.store import require_objects
+    from pipeline.store.resume_parts import ResumeFolder, parts_folder
+    from pipeline.synthesis.optimize import SynthesisConfig
+    from pipeline.synthesis.pairs import (
+        PairTask,
+        energy_columns,
+        pair_seed,
+        pairs_key,
+        run_pairs,
+        seed_grasps,
+        seeds_by_pair,
+    )
+
     t0 = time.perf_counter()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)

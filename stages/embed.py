@@ -20,17 +20,6 @@ import typer
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import option_or_param, param, resolve_path
-from pipeline.hands.store import read_hand, require_hands
-from pipeline.objects.store import read_object, require_objects
-from pipeline.shape.checkpoint import load_encoder
-from pipeline.shape.embedding import POOLS
-from pipeline.shape.embedding_store import (
-    embed_hand,
-    embed_object,
-    hand_embedding_path,
-    object_embedding_path,
-    prune,
-)
 from stages.common import context, echo, reports_errors
 
 
@@ -49,6 +38,18 @@ def embed(hand: Annotated[list[str] | None, typer.Option(
           force: Annotated[bool, typer.Option(help="recompute even if up to date")] = False,
           ) -> None:
     """The embed stage (DVC): link tokens per hand, patch tokens per object (cached)."""
+    from pipeline.hands.store import read_hand, require_hands
+    from pipeline.objects.store import read_object, require_objects
+    from pipeline.shape.checkpoint import load_encoder
+    from pipeline.shape.embedding import POOLS
+    from pipeline.shape.embedding_store import (
+        embed_hand,
+        embed_object,
+        hand_embedding_path,
+        object_embedding_path,
+        prune,
+    )
+
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)
     objects_store = param(params, "objects.store", Path, root=root)

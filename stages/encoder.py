@@ -21,17 +21,12 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import torch
 import typer
-from tqdm import tqdm
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import config_from_params, param, resolve_path
-from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
-from pipeline.shape.encoder import PRESETS, ShapeVAE, count_parameters, preset
-from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 from stages.common import (
     context,
     echo,
@@ -46,6 +41,8 @@ app = typer.Typer(no_args_is_help=True, add_completion=False,
 
 def encoder_config_from_params(params: dict, root: Path):
     """``encoder.preset`` + ``encoder.overrides`` → EncoderConfig."""
+    from pipeline.shape.encoder import PRESETS, preset
+
     name = param(params, "encoder.preset", str, root=root)
     over = param(params, "encoder.overrides", dict, root=root)
     try:
@@ -67,12 +64,18 @@ def pretrain_cmd(
             help="auto | cpu | cuda [params: encoder.device]")] = None,
 ) -> None:
     """Pretrain the shape VAE on the local corpus; report held-out reconstruction."""
+    import torch
+    from tqdm import tqdm
+
+    from pipeline.shape.checkpoint import save_checkpoint
     from pipeline.shape.corpus import (
         CorpusConfig,
         build_corpus,
         corpus_digest,
         split_holdout,
     )
+    from pipeline.shape.encoder import ShapeVAE, count_parameters
+    from pipeline.shape.pretraining import PretrainConfig, pretrain, reconstruction_metrics
 
     root, params = context()
     ckpt = resolve_path(out, params, "encoder.checkpoint", root)
@@ -163,6 +166,9 @@ def load_cmd(
             help="latent tokens the encoder uses by default (released: 2048)")] = None,
 ) -> None:
     """Read only the encoder tensors of a safetensors file and write a project checkpoint."""
+    from pipeline.shape.checkpoint import encoder_digest, load_encoder, save_checkpoint
+    from pipeline.shape.encoder import count_parameters
+
     root, _ = context()
     src = user_path(path, root)
     dst = user_path(out, root)

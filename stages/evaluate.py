@@ -17,10 +17,8 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import pyarrow.parquet as pq
-import torch
 import typer
 
 from pipeline.core.atomic import atomic_path
@@ -28,18 +26,11 @@ from pipeline.core.devices import default_workers
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
-from pipeline.evaluation.loo import leave_one_out
-from pipeline.evaluation.run import EvalHand, Row, conditions, evaluate, rows_table
-from pipeline.hands.ik import IKConfig
-from pipeline.hands.kinematics import HandKinematics
-from pipeline.physics.pair_assets import PhysicsAssets
-from pipeline.physics.stability import SIMULATORS, Protocol
-from pipeline.somo.checkpoint import check_compatible, load_model
-from pipeline.somo.config import SampleConfig
-from pipeline.somo.inputs import load_sampling_inputs
-from pipeline.somo.schedule import DDPMSchedule
-from pipeline.synthesis.optimize import SynthesisConfig
+from pipeline.physics.engines import SIMULATORS
 from stages.common import context, echo, reports_errors, user_path, warn
+
+if TYPE_CHECKING:
+    from pipeline.evaluation.run import Row
 
 
 def _summary(rows: list[Row], key: str) -> dict[str, dict]:
@@ -84,6 +75,20 @@ def evaluate_model(
         seed: Annotated[int | None, typer.Option(help="[params: seed]")] = None,
 ) -> None:
     """The evaluate stage (DVC): success, diversity, efficiency, PF/DF on held-out objects."""
+    import pyarrow.parquet as pq
+    import torch
+
+    from pipeline.evaluation.run import EvalHand, conditions, evaluate, rows_table
+    from pipeline.hands.ik import IKConfig
+    from pipeline.hands.kinematics import HandKinematics
+    from pipeline.physics.pair_assets import PhysicsAssets
+    from pipeline.physics.stability import Protocol
+    from pipeline.somo.checkpoint import check_compatible, load_model
+    from pipeline.somo.config import SampleConfig
+    from pipeline.somo.inputs import load_sampling_inputs
+    from pipeline.somo.schedule import DDPMSchedule
+    from pipeline.synthesis.optimize import SynthesisConfig
+
     t0 = time.perf_counter()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)
@@ -209,6 +214,8 @@ def gather_loo(experiments: Annotated[Path, typer.Argument(
                out: Annotated[Path | None, typer.Option(
                    help="[default: <evaluate.dir>/loo.json]")] = None) -> None:
     """Leave-one-out: each hand's success annotation-free vs supervised, from DVC experiments."""
+    from pipeline.evaluation.loo import leave_one_out
+
     root, params = context()
     src = user_path(experiments, root)
     try:

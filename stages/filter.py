@@ -16,10 +16,9 @@ import json
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from tqdm import tqdm
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import default_workers
@@ -27,17 +26,11 @@ from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.executors import ADDRESS_HELP, EXECUTORS, INSTALL_FIX, executor_choice
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
-from pipeline.grasps.store import read_grasps, write_grasps
-from pipeline.grasps.table import select_rows
-from pipeline.hands.store import require_hands
-from pipeline.objects.store import open_objects_store
-from pipeline.physics.agreement import compare_verdicts
-from pipeline.physics.filter import filter_table, finish
-from pipeline.physics.pair_assets import PhysicsAssets
-from pipeline.physics.runner import RowResult
-from pipeline.physics.stability import PUSH_ORDER, SIMULATORS, Protocol, simulator_name
+from pipeline.physics.engines import SIMULATORS
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
+if TYPE_CHECKING:
+    from pipeline.physics.runner import RowResult
 
 @reports_errors
 def filter_grasps(grasps: Annotated[Path | None, typer.Option(
@@ -67,6 +60,16 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
                   ) -> None:
     """The filter stage (DVC): simulate every grasp (pybullet or MuJoCo) and mark the stable
     ones."""
+    from tqdm import tqdm
+
+    from pipeline.grasps.store import read_grasps, write_grasps
+    from pipeline.grasps.table import select_rows
+    from pipeline.hands.store import require_hands
+    from pipeline.objects.store import open_objects_store
+    from pipeline.physics.filter import filter_table, finish
+    from pipeline.physics.pair_assets import PhysicsAssets
+    from pipeline.physics.stability import PUSH_ORDER, Protocol, simulator_name
+
     t0 = time.perf_counter()
     root, params = context()
     src = user_path(grasps, root) if grasps is not None else param(params, "filter.input",
@@ -169,6 +172,9 @@ def compare_filters(a: Annotated[Path, typer.Argument(help="a filter output (e.g
                         help="also write the table as JSON here")] = None) -> None:
     """Do two filter outputs of the same grasps agree? Per hand: verdict agreement, Cohen's
     kappa, displacement rank correlation (grasps simulated ok in both)."""
+    from pipeline.grasps.store import read_grasps
+    from pipeline.physics.agreement import compare_verdicts
+
     root, _ = context()
     paths = [user_path(p, root) for p in (a, b)]
     (ta, _), (tb, _) = (read_grasps(p) for p in paths)

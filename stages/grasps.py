@@ -7,20 +7,17 @@ module reads the options and params, calls them and prints their reports.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import option_or_param, param, resolve_path
 from pipeline.core.paths import relative_to_root
-from pipeline.grasps.cmap_export import export_file
-from pipeline.grasps.cmap_formats import VARIANTS
-from pipeline.grasps.cmap_import import MIMIC_TOL, ImportReport, import_file
-from pipeline.grasps.splits import read_split
-from pipeline.grasps.store import read_grasps, validate_grasps
-from schemas.grasps import REJECT_REASONS, SPLITS
 from stages.common import context, echo, reports_errors, user_path, warn
+
+if TYPE_CHECKING:
+    from pipeline.grasps.cmap_import import ImportReport
 
 app = typer.Typer(no_args_is_help=True, help="Imported grasp files: validate, stats.")
 
@@ -39,6 +36,9 @@ def parse_pairs(entries: list[str] | None, what: str) -> dict[str, str]:
 
 
 def print_import_report(rep: ImportReport, root: Path) -> None:
+    from pipeline.grasps.cmap_import import MIMIC_TOL
+    from schemas.grasps import REJECT_REASONS, SPLITS
+
     L = rep.layout
     rot = {"rot6d": "rot6d root", "euler_xyz": "Euler XYZ root"}[L.rotation]
     echo(f"import {rep.source}: {rep.rows} rows, format {L.name} ({L.arity}-tuples, {rot}"
@@ -106,6 +106,10 @@ def import_grasps(
                  "[params: grasps.tolerance]")] = None,
 ) -> None:
     """CMapDataset / CMapDataset_filtered / MultiDex torch file → grasps Parquet + rejects."""
+    from pipeline.grasps.cmap_formats import VARIANTS
+    from pipeline.grasps.cmap_import import import_file
+    from pipeline.grasps.splits import read_split
+
     root, params = context()
     src = user_path(source, root)
     store_p = resolve_path(store, params, "hands.store", root)
@@ -150,6 +154,8 @@ def export_grasps(
                  "[default: the robot name of the source]")] = None,
 ) -> None:
     """Grasps Parquet → CMap-style torch file ({'info', 'metadata'}), bit-exact round trip."""
+    from pipeline.grasps.cmap_export import export_file
+
     root, _ = context()
     rep = export_file(user_path(grasps, root), target=format, out=user_path(out, root),
                       hand_map=parse_pairs(hand_map, "HAND=ROBOT"))
@@ -166,6 +172,8 @@ def validate(file: Annotated[Path, typer.Argument(help="grasps Parquet")],
              store: Annotated[Path | None, typer.Option(
                  help="hands store [params: hands.store]")] = None) -> None:
     """Re-derive every invariant of a grasps file against the hands store (exit 2 if broken)."""
+    from pipeline.grasps.store import validate_grasps
+
     root, params = context()
     store_p = resolve_path(store, params, "hands.store", root)
     p = user_path(file, root)
@@ -181,6 +189,8 @@ def validate(file: Annotated[Path, typer.Argument(help="grasps Parquet")],
 @reports_errors
 def stats(file: Annotated[Path, typer.Argument(help="grasps Parquet")]) -> None:
     """Counts per hand × object × split."""
+    from pipeline.grasps.store import read_grasps
+
     root, _ = context()
     p = user_path(file, root)
     table, _meta = read_grasps(p)

@@ -4,20 +4,16 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
-import numpy as np
 import typer
-from tqdm import tqdm
 
 from pipeline.core.errors import HandFolderError, SomoError
 from pipeline.core.params import option_or_param, resolve_path
-from pipeline.geometry.simplify import DISPLAY_FACES
-from pipeline.hands.folder import discover
-from pipeline.hands.model import load_hand
-from pipeline.hands.record import HandRecord, compute_hand_record
-from pipeline.hands.store import write_hands
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
+
+if TYPE_CHECKING:
+    from pipeline.hands.record import HandRecord
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
                                              "generate procedural hands.")
@@ -29,6 +25,9 @@ DirOpt = Annotated[Optional[Path], typer.Option("--dir", help="hands folder [par
 @reports_errors
 def list_hands(hands_dir: DirOpt = None) -> None:
     """List the hand folders in the hands folder, with DOF / stored joints and token links."""
+    from pipeline.hands.folder import discover
+    from pipeline.hands.model import load_hand
+
     root, params = context()
     d = resolve_path(hands_dir, params, "hands.dir", root)
     folders = discover(d)
@@ -47,6 +46,10 @@ def list_hands(hands_dir: DirOpt = None) -> None:
 
 
 def _report(rec: HandRecord) -> list[str]:
+    import numpy as np
+
+    from pipeline.geometry.simplify import DISPLAY_FACES
+
     h = rec.hand
     lines = [f"hand {h.name}: {h.source.urdf_path}",
              f"  DOF {h.n_dof} independent / {h.n_joints} stored joints, {len(h.mimic)} mimic",
@@ -94,6 +97,9 @@ def check(path: Annotated[Path, typer.Argument(help="hand folder or .urdf file")
           seed: Annotated[Optional[int], typer.Option(help="sampling seed [params: seed]")] = None
           ) -> None:
     """Load one hand (meshes included) and print DOF, mimic, limits, token links and warnings."""
+    from pipeline.hands.model import load_hand
+    from pipeline.hands.record import compute_hand_record
+
     root, params = context()
     rec = compute_hand_record(
         load_hand(user_path(path, root)),
@@ -104,6 +110,11 @@ def check(path: Annotated[Path, typer.Argument(help="hand folder or .urdf file")
 
 
 def build_records(folders: list[Path], *, n_points: int, seed: int) -> list[HandRecord]:
+    from tqdm import tqdm
+
+    from pipeline.hands.model import load_hand
+    from pipeline.hands.record import compute_hand_record
+
     records = []
     for f in tqdm(folders, desc="hands", unit="hand", leave=False, disable=not stderr_is_tty()):
         records.append(compute_hand_record(load_hand(f), n_points=n_points, seed=seed))
@@ -122,6 +133,9 @@ def build(hands_dir: DirOpt = None,
           seed: Annotated[Optional[int], typer.Option(help="sampling seed [params: seed]")] = None,
           ) -> None:
     """The hands stage (DVC): every hand folder → one Zarr store + a Parquet manifest."""
+    from pipeline.hands.folder import discover
+    from pipeline.hands.store import write_hands
+
     root, params = context()
     d = resolve_path(hands_dir, params, "hands.dir", root)
     store = resolve_path(out, params, "hands.store", root)

@@ -7,15 +7,9 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from tqdm import tqdm
 
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import option_or_param, param, resolve_path
-from pipeline.objects.decomposition import METHODS, DecompositionParams
-from pipeline.objects.folder import discover_objects
-from pipeline.objects.generator import default_objects, write_object
-from pipeline.objects.record import compute_object_record
-from pipeline.objects.store import write_objects
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Objects: build the objects store, generate the "
@@ -29,6 +23,8 @@ DirOpt = Annotated[Optional[Path], typer.Option("--dir",
 @reports_errors
 def list_objects(objects_dir: DirOpt = None) -> None:
     """List object folders (<dataset>/<name>/) and the mesh each uses."""
+    from pipeline.objects.folder import discover_objects
+
     root, params = context()
     for src in discover_objects(resolve_path(objects_dir, params, "objects.dir", root)):
         echo(f"{src.object_id:32s} {src.mesh_ref}  scale {src.scale[0]:g}")
@@ -47,6 +43,13 @@ def build(objects_dir: DirOpt = None,
           seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
           ) -> None:
     """The objects stage (DVC): every object → surface sample, SDF grid, mass, convex parts."""
+    from tqdm import tqdm
+
+    from pipeline.objects.decomposition import METHODS, DecompositionParams
+    from pipeline.objects.folder import discover_objects
+    from pipeline.objects.record import compute_object_record
+    from pipeline.objects.store import write_objects
+
     root, params = context()
     d = resolve_path(objects_dir, params, "objects.dir", root)
     store = resolve_path(out, params, "objects.store", root)
@@ -108,6 +111,8 @@ def generate(out: Annotated[Path, typer.Option(help="dataset folder to write int
              ) -> None:
     """Write the project's procedural default objects (boxes, cylinders, spheres, tori,
     pyramids at 4/8/12 cm, a mug, a bottle) as STL folders."""
+    from pipeline.objects.generator import default_objects, write_object
+
     root, _ = context()
     target = user_path(out, root)
     for name, make in default_objects().items():

@@ -21,14 +21,6 @@ from pipeline.core.params import (
     param,
     resolve_path,
 )
-from pipeline.hands.prior import PriorConfig
-from pipeline.hands.prior_store import (
-    config_dict,
-    config_hash,
-    existing_hash,
-    write_prior,
-)
-from pipeline.hands.store import read_hand, require_hands
 from stages.common import context, echo, reports_errors, stderr_is_tty
 
 
@@ -47,6 +39,10 @@ def prior(hand: Annotated[Optional[list[str]], typer.Option(
           force: Annotated[bool, typer.Option(help="recompute even if up to date")] = False,
           ) -> None:
     """The prior stage (DVC): FK samples of each hand's configuration space (no grasp labels)."""
+    from pipeline.hands.prior import PriorConfig
+    from pipeline.hands.prior_store import config_dict, config_hash, existing_hash, write_prior
+    from pipeline.hands.store import read_hand, require_hands
+
     root, params = context()
     store_p = resolve_path(store, params, "hands.store", root)
     out_d = resolve_path(out, params, "prior.dir", root)

@@ -11,44 +11,25 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
-import torch
-import trimesh
 import typer
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.errors import InputError
 from pipeline.core.params import param
-from pipeline.grasps.table import pose_matrices, q_matrix
-from pipeline.hands.kinematics import HandKinematics
-from pipeline.hands.model import load_hand
-from pipeline.hands.store import hand_source_folder, read_hand
-from pipeline.objects.store import read_object
-from pipeline.report.figures import (
-    guidance_curve,
-    image_png,
-    loss_curves,
-    success_per_hand,
-)
-from pipeline.report.page import Render, ReportInputs, build_page
-from pipeline.report.renders import (
-    GREEN,
-    GREY,
-    OBJECT,
-    display_mesh,
-    hand_meshes,
-    posed_hand,
-    render_scene,
-)
-from pipeline.somo.checkpoint import read_model_info
 from stages.common import context, echo, reports_errors, user_path
+
+if TYPE_CHECKING:
+    import numpy as np
+    import pyarrow as pa
+
+    from pipeline.report.page import Render
 
 
 def _losses(path: Path) -> dict[str, np.ndarray]:
+    import numpy as np
+
     if not path.is_file():
         return {}
     lines = path.read_text().splitlines()
@@ -59,6 +40,28 @@ def _losses(path: Path) -> dict[str, np.ndarray]:
 
 def _renders(grasps: pa.Table, rows: list[dict], *, root: Path, params: dict, per_hand: int,
              size: int) -> list[Render]:
+    import numpy as np
+    import pyarrow as pa
+    import torch
+    import trimesh
+
+    from pipeline.grasps.table import pose_matrices, q_matrix
+    from pipeline.hands.kinematics import HandKinematics
+    from pipeline.hands.model import load_hand
+    from pipeline.hands.store import hand_source_folder, read_hand
+    from pipeline.objects.store import read_object
+    from pipeline.report.figures import image_png
+    from pipeline.report.page import Render
+    from pipeline.report.renders import (
+        GREEN,
+        GREY,
+        OBJECT,
+        display_mesh,
+        hand_meshes,
+        posed_hand,
+        render_scene,
+    )
+
     hands_store = param(params, "hands.store", Path, root=root)
     objects_store = param(params, "objects.store", Path, root=root)
     hands_dir = param(params, "hands.dir", Path, root=root)
@@ -101,6 +104,13 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                help="held-out objects rendered per hand [params: report.renders_per_hand]")]
            = None) -> None:
     """The report stage (DVC): the evaluation as one HTML page (tables, plots, renders)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from pipeline.report.figures import guidance_curve, loss_curves, success_per_hand
+    from pipeline.report.page import ReportInputs, build_page
+    from pipeline.somo.checkpoint import read_model_info
+
     root, params = context()
     ev = param(params, "evaluate.dir", Path, root=root)
     dst = user_path(out, root) if out is not None else param(params, "report.out", Path,

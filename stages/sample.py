@@ -14,22 +14,12 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
-import torch
 import typer
 
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
-from pipeline.grasps.store import write_grasps
-from pipeline.grasps.table import hand_meta
-from pipeline.hands.ik import IKConfig
-from pipeline.hands.kinematics import HandKinematics
-from pipeline.somo.config import SampleConfig
-from pipeline.somo.inputs import load_sampling_inputs
-from pipeline.somo.sampler import object_conditions, sample_grasps, samples_table
-from pipeline.somo.schedule import DDPMSchedule
 from stages.common import context, echo, reports_errors, user_path, warn
 
 
@@ -57,6 +47,18 @@ def sample(hand: Annotated[list[str] | None, typer.Option(
                help="auto | cpu | cuda [params: sample.device]")] = None,
            ) -> None:
     """The sample stage (DVC): DDIM + guidance over link poses, then IK, to a grasps file."""
+    import numpy as np
+    import torch
+
+    from pipeline.grasps.store import write_grasps
+    from pipeline.grasps.table import hand_meta
+    from pipeline.hands.ik import IKConfig
+    from pipeline.hands.kinematics import HandKinematics
+    from pipeline.somo.config import SampleConfig
+    from pipeline.somo.inputs import load_sampling_inputs
+    from pipeline.somo.sampler import object_conditions, sample_grasps, samples_table
+    from pipeline.somo.schedule import DDPMSchedule
+
     t0 = time.perf_counter()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)

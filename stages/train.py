@@ -17,23 +17,13 @@ import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
-import torch
 import typer
-from tqdm import tqdm
 
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import config_from_params, param, string_list
 from pipeline.core.paths import relative_to_root
-from pipeline.hands.store import read_hand
-from pipeline.objects.store import open_objects_store
-from pipeline.somo.checkpoint import check_compatible, load_model, save_model
-from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
-from pipeline.somo.dataset import build_training_set, split_objects
-from pipeline.somo.denoiser import count_parameters
-from pipeline.somo.train import LOG_COLUMNS, train
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
@@ -55,6 +45,18 @@ def train_model(
             help="auto | cpu | cuda [params: train.device]")] = None,
 ) -> None:
     """The train stage (DVC): SOMO's denoiser on GT grasps + the morphology prior."""
+    import numpy as np
+    import torch
+    from tqdm import tqdm
+
+    from pipeline.hands.store import read_hand
+    from pipeline.objects.store import open_objects_store
+    from pipeline.somo.checkpoint import check_compatible, load_model, save_model
+    from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
+    from pipeline.somo.dataset import build_training_set, split_objects
+    from pipeline.somo.denoiser import count_parameters
+    from pipeline.somo.train import LOG_COLUMNS, train
+
     t0 = time.perf_counter()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)

@@ -16,11 +16,16 @@ SOMO = "somo-data"
 
 
 def command_module(words: list[str]) -> str:
-    """The module whose function ``somo-data WORDS…`` runs (through the typer app)."""
-    from stages.cli import app
+    """The module whose function ``somo-data WORDS…`` runs (the command table of the entry
+    point, then the typer app of a command group)."""
+    from stages.cli import COMMANDS, target
 
-    group: typer.Typer = app
-    for w in words:
+    assert words and words[0] in COMMANDS, f"`{SOMO} {' '.join(words)}`: no such command"
+    group = target(words[0])
+    if not isinstance(group, typer.Typer):
+        assert len(words) == 1, f"`{SOMO} {' '.join(words)}`: {words[0]} has no sub-commands"
+        return group.__module__
+    for w in words[1:]:
         for c in group.registered_commands:
             if (c.name or c.callback.__name__) == w:
                 return c.callback.__module__

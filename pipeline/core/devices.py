@@ -1,14 +1,19 @@
-"""Where work runs: the torch device a ``device`` parameter names, and how many cores there are."""
+"""Where work runs: the torch device a ``device`` parameter names, and how many cores there are.
+
+torch is imported by the functions that use it, so that a command that only counts cores (the
+filter's workers) does not load it."""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
-
-import torch
+from typing import TYPE_CHECKING
 
 from pipeline.core.errors import ParamsError
+
+if TYPE_CHECKING:
+    import torch
 
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -16,6 +21,8 @@ DEVICES = ("auto", "cpu", "cuda")
 def pick_device(name: str) -> torch.device:
     """``auto`` → CUDA when present, else CPU; ``cpu`` / ``cuda`` as named (ParamsError when
     CUDA is asked for and absent, or the name is unknown)."""
+    import torch
+
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
@@ -38,6 +45,8 @@ def default_workers() -> int:
 def torch_threads(n: int) -> Iterator[None]:
     """Run the block on ``n`` torch intra-op threads, then restore the caller's count (a GEMM's
     rounding depends on its thread count: a leaked count changes later stages' numbers)."""
+    import torch
+
     threads = torch.get_num_threads()
     torch.set_num_threads(n)
     try:

@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.physics.bodies import ObjectBody, PhysicsHand
+from pipeline.physics.engines import SIMULATORS
 
 PUSH_ORDER = ("+x", "+y", "+z", "-x", "-y", "-z")
 _PUSH_DIRS = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]],
@@ -113,9 +114,6 @@ def body_friction(combined: float) -> float:
     """The lateral friction to give each of the two bodies of a contact so that Bullet's
     combined coefficient (their product) is ``combined``."""
     return math.sqrt(combined)
-
-
-SIMULATORS = ("pybullet", "mujoco")    # ``filter.simulator`` choices (:func:`make_world`)
 
 
 def check_simulator(simulator: str) -> str:
