@@ -102,12 +102,14 @@ def test_bench_and_tests_import_no_private_name():
 
 
 def test_every_code_path_the_docs_name_exists():
-    """params.yaml, dvc.yaml and the README point users at files (``pipeline/physics/stability.py
-    Protocol``); a path a move left behind sends them nowhere."""
+    """params.yaml, dvc.yaml, the README and the docs pages point users at files
+    (``pipeline/physics/stability.py Protocol``); a path a move left behind sends them nowhere."""
     import re
 
     missing = []
-    for doc in ("params.yaml", "dvc.yaml", "README.md"):
+    docs = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "docs").rglob("*.md"))
+    assert docs, "no docs pages"
+    for doc in ("params.yaml", "dvc.yaml", "README.md", *docs):
         text = (ROOT / doc).read_text()
         for m in re.finditer(r"\b((?:pipeline|stages|schemas|bench|tests)/[\w/]*\.py)\b", text):
             if not (ROOT / m.group(1)).is_file():
