@@ -25,7 +25,11 @@ from dense_assets import DENSE_LINKS, write_dense_hand, write_dense_object
 from somo_project import somo_params
 from stage_project import build_project
 
-from pipeline.geometry.simplify import PYBULLET_MAX_VERTICES, simplify, within_pybullet_visual
+from pipeline.geometry.simplify import (
+    PYBULLET_MAX_VERTICES,
+    simplify,
+    within_pybullet_visual,
+)
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.model import load_hand
 from pipeline.hands.store import read_hand

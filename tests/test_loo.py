@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import shutil
 
-import pytest
 from cli import assert_ok, assert_one_error, run
 from stage_project import REPO
 
