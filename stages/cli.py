@@ -13,6 +13,7 @@ from stages import grasps, hands, objects, prior
 from stages import report as report_stage
 from stages import sample as sample_stage
 from stages import train as train_stage
+from stages import view as view_stage
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, rich_markup_mode=None,
                   help="Build, check and use dexterous-grasp datasets for many robot hands.")
@@ -32,6 +33,7 @@ app.command("sample")(sample_stage.sample)
 app.command("evaluate")(evaluate_stage.evaluate_model)
 app.command("loo")(evaluate_stage.gather_loo)
 app.command("report")(report_stage.report)
+app.command("view")(view_stage.view)
 
 
 METAVARS = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "Path": "PATH", "bool": ""}
