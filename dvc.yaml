@@ -398,6 +398,7 @@ stages:
       - report
     outs:
       - artifacts/report/index.html
+      - artifacts/report/renders.png
 
 # `dvc plots show`: the curves of the files the stages write.
 plots:

@@ -4,7 +4,8 @@ Reads the evaluation (``evaluate.dir``: ``pairs.parquet``, ``grasps/``, ``metric
 ``timings.json``), the training runs' losses and checkpoints, the hands and objects stores
 (meshes for the renders) and writes ``report.out`` (``artifacts/report/index.html``): the
 paper-style tables, the plots and, per hand, renders of a successful and a failed grasp on a few
-held-out objects (annotation-free hands tinted green).
+held-out objects (annotation-free hands tinted green), each pair also as an interactive 3D scene
+in the page; and the render pairs as one picture beside it (``renders.png``, the README's).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from pipeline.report.figures import (
     guidance_curve,
     image_png,
     loss_curves,
+    render_grid,
     success_per_hand,
 )
 from pipeline.report.page import Render, ReportInputs, build_page
@@ -40,12 +42,15 @@ from pipeline.report.renders import (
     GREY,
     OBJECT,
     display_mesh,
+    grasp_link_poses,
     hand_meshes,
-    posed_hand,
     render_scene,
 )
+from pipeline.report.scene3d import pair_glb
 from pipeline.somo.checkpoint import read_model_info
 from stages.common import context, echo, reports_errors, user_path
+
+GRID_NAME = "renders.png"      # the render pairs as one picture, beside the page
 
 
 def _losses(path: Path) -> dict[str, np.ndarray]:
@@ -81,17 +86,23 @@ def _renders(grasps: pa.Table, rows: list[dict], *, root: Path, params: dict, pe
                 meshes[o] = display_mesh(trimesh.Trimesh(so.arrays["mesh_vertices"],
                                                          so.arrays["mesh_faces"], process=False))
             color = GREEN if free.get(h) else GREY
-            imgs = []
+            imgs, poses = [], []
             for want in (True, False):
                 idx = np.flatnonzero((hand_col == h) & (obj_col == o) & (ok == want))
                 if not len(idx):
                     imgs.append(None)
+                    poses.append(None)
                     continue
                 row = grasps.take(pa.array(idx[:1]))
-                links = posed_hand(hm, kin, q_matrix(row)[0], pose_matrices(row)[0])
+                T = grasp_link_poses(kin, q_matrix(row)[0], pose_matrices(row)[0])
+                links = [m.copy().apply_transform(Tl) for m, Tl in zip(hm.meshes, T)
+                         if m is not None]
                 imgs.append(image_png(render_scene([(meshes[o], OBJECT)] +
                                                    [(m, color) for m in links], size=size)))
-            out.append(Render(h, o, bool(free.get(h)), imgs[0], imgs[1]))
+                poses.append(T)
+            scene = pair_glb(meshes[o], hm.meshes, poses, hand_color=color, object_color=OBJECT) \
+                if any(p is not None for p in poses) else None
+            out.append(Render(h, o, bool(free.get(h)), imgs[0], imgs[1], scene))
     return out
 
 
@@ -166,4 +177,14 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                  "dvc exp show --json > FILE; somo-data loo FILE (README: Leave-one-out)."))
     with atomic_path(dst) as tmp:
         tmp.write_text(page, encoding="utf-8")
-    echo(f"report: {len(rows)} table rows, {len(plots)} plots, {len(rend)} render pairs → {dst}")
+    grid = dst.with_name(GRID_NAME)
+    if rend:
+        with atomic_path(grid) as tmp:
+            tmp.write_bytes(render_grid([(f"{r.hand} on {r.object_id}", r.success, r.failure,
+                                          r.annotation_free) for r in rend]))
+    elif grid.exists():
+        grid.unlink()                  # no renders this time: no stale grid beside the page
+    scenes = sum(r.scene is not None for r in rend)
+    echo(f"report: {len(rows)} table rows, {len(plots)} plots, {len(rend)} render pairs "
+         f"({scenes} 3D scenes), {len(page.encode()) / 1e6:.1f} MB → {dst}"
+         + (f"; render grid → {grid}" if rend else ""))

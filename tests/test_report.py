@@ -1,25 +1,23 @@
 """``somo-data evaluate`` and ``report`` through the real stages on the small SOMO project
-(tests/somo_project.py), and the page opened in a real browser (Debian's headless chromium):
-every table has numbers, every image loads, the screenshot is not blank. Skips with a reason
-where chromium is absent (``.ci/run`` installs it)."""
+(tests/somo_project.py), and the page opened in a real browser (Debian's headless chromium,
+tests/browser.py): every table has numbers, every image and every 3D scene loads, the screenshot
+is not blank and the 3D view draws meshes; the render grid PNG beside the page. Skips with a
+reason where chromium is absent (``.ci/run`` installs it)."""
 
 from __future__ import annotations
 
 import json
 import re
-import shutil
-import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import yaml
+from browser import CHROMIUM, SKIP_REASON, Browser
 from cli import assert_ok, assert_one_error, in_project
 from somo_project import JAW, SPHERE, THREE, build_somo_project, set_params
-
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
 @pytest.fixture(scope="module")
@@ -60,28 +58,41 @@ def test_evaluate_writes_the_paper_tables_deterministically(evaluated):
     assert "--allow-train-objects" in line
 
 
-def _dump_dom(page: Path, tmp: Path) -> str:
-    r = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp / 'profile-dom'}",
-                        "--virtual-time-budget=5000", "--dump-dom", page.as_uri()],
-                       capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r.stdout
+ALL_LOADED = ("(function () {{ var s = document.body && document.body.getAttribute('{0}');"
+              " if (!s) return null; var p = s.split('/'); return p[0] === p[1] ? s : null; }})()")
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install "
-                                             "chromium; .ci/run does)")
+@pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_report_opens_in_a_real_browser(evaluated, tmp_path):
-    assert_ok(in_project(evaluated, "report"))
+    text = assert_ok(in_project(evaluated, "report"))
     page = evaluated / "artifacts" / "report" / "index.html"
-    dom = _dump_dom(page, tmp_path)
-    loaded = re.search(r'data-images-loaded="(\d+)/(\d+)"', dom)
-    assert loaded, "the page's load check did not run"
-    ok, total = map(int, loaded.groups())
-    assert total >= 4 and ok == total                     # plots and renders, every one loads
-    tables = re.findall(r"<table>(.*?)</table>", dom, flags=re.S)
+    html_text = page.read_text()
+    # self-contained: nothing is fetched from elsewhere (data URIs and inline scripts only)
+    assert not re.search(r"""(src|href)=["']?(https?:|//)""", html_text)
+    assert "<model-viewer" in html_text and "3D scenes" in text
+    with Browser(width=1280, height=2000) as b:
+        b.open(page.as_uri())
+        loaded = b.wait_for(ALL_LOADED.format("data-images-loaded"))
+        ok, total = map(int, loaded.split("/"))
+        assert total >= 4 and ok == total                  # plots and renders, every one loads
+        # every render pair's 3D scene loads in the inlined viewer (WebGL on SwiftShader)
+        scenes = b.wait_for(ALL_LOADED.format("data-scenes-loaded"), timeout=180)
+        n_pairs = len(re.findall(r'class="render( free-hand)?"', html_text))
+        assert scenes == f"{n_pairs}/{n_pairs}" and n_pairs >= 1, scenes
+        assert b.evaluate("document.body.getAttribute('data-scene-error')") is None
+        dom = b.evaluate("document.documentElement.outerHTML")
+        box = b.evaluate("(function () { var m = document.querySelector('model-viewer');"
+                         " m.scrollIntoView(); var r = m.getBoundingClientRect();"
+                         " return {x: r.x + window.scrollX, y: r.y + window.scrollY,"
+                         " width: r.width, height: r.height}; })()")
+        time.sleep(1.0)                                    # a frame after the scroll
+        scene_png = b.screenshot(tmp_path / "scene.png", clip=box)
+        b.evaluate("window.scrollTo(0, 0)")
+        shot = b.screenshot(tmp_path / "report.png")
+    tables = re.findall(r"<table>(.*?)</table>", dom, flags=re.DOTALL)
     assert len(tables) >= 4
     for t in tables:
-        cells = re.findall(r"<td>(.*?)</td>", t, flags=re.S)
+        cells = re.findall(r"<td>(.*?)</td>", t, flags=re.DOTALL)
         assert any(re.fullmatch(r"-?\d+(\.\d+)?", c.strip()) for c in cells), t[:300]
     # the page's main table is the main condition's (not another condition of the sweep)
     rows = pq.read_table(evaluated / "artifacts" / "evaluate" / "pairs.parquet").to_pylist()
@@ -89,17 +100,36 @@ def test_report_opens_in_a_real_browser(evaluated, tmp_path):
                and r["object"] == "all")
     first = re.search(r"<tbody><tr><td>" + JAW + r"</td><td>([^<]*)</td>", tables[0])
     assert first and float(first.group(1)) == pytest.approx(jaw["success_rate"], abs=0.05)
-    shot = tmp_path / "report.png"
-    r = subprocess.run([CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'profile-shot'}",
-                        "--window-size=1280,2000", f"--screenshot={shot}", page.as_uri()],
-                       capture_output=True, text=True, timeout=180)
-    assert r.returncode == 0 and shot.is_file(), r.stderr[-2000:]
     import matplotlib.image as mpimg
 
     img = mpimg.imread(shot)[..., :3]
     # not blank: a good share of the page is drawn (text, tables, plots, renders)
     assert (img.mean(axis=2) < 0.9).mean() > 0.03
     assert np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0).shape[0] > 200
+    # the 3D view draws meshes: pixels away from its flat background (#f6f8fa), in colour
+    sc = (mpimg.imread(scene_png)[..., :3] * 255).astype(int)
+    assert sc.shape[:2] == (round(box["height"]), round(box["width"]))
+    drawn = np.abs(sc - np.array([0xf6, 0xf8, 0xfa])).sum(axis=2) > 30
+    assert drawn.sum() > 20, drawn.sum()
+    assert np.unique(sc[drawn], axis=0).shape[0] > 10
+
+
+def test_report_writes_the_render_grid(evaluated):
+    assert_ok(in_project(evaluated, "report"))
+    page = (evaluated / "artifacts" / "report" / "index.html").read_text()
+    grid = evaluated / "artifacts" / "report" / "renders.png"
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(grid)
+    n_pairs = len(re.findall(r'class="render( free-hand)?"', page))
+    size = yaml.safe_load((evaluated / "params.yaml").read_text())["report"]["render_size"]
+    cols = min(2, n_pairs)
+    rows = -(-n_pairs // cols)
+    # each render at its own pixel size, pairs 16 px apart, a 32 px title over each
+    assert img.shape[:2] == (rows * (size + 32) + (rows - 1) * 16,
+                             2 * cols * size + (cols - 1) * 16)
+    # the renders are in it: its pixels are the page's stills (same colours, not a blank)
+    assert np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0).shape[0] > 50
 
 
 def test_report_without_an_evaluation_exits_2(evaluated):

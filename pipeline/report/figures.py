@@ -1,5 +1,5 @@
 """The report's plots (matplotlib, Agg, PNG bytes): success per hand, the guidance curve, the
-training-loss curves."""
+training-loss curves, and the grid of grasp renders (the README's picture)."""
 
 from __future__ import annotations
 
@@ -99,4 +99,52 @@ def image_png(rgb: np.ndarray) -> bytes:
     plt = _plt()
     buf = io.BytesIO()
     plt.imsave(buf, rgb, format="png")
+    return buf.getvalue()
+
+
+def render_grid(pairs: list[tuple[str, bytes | None, bytes | None, bool]], *,
+                per_row: int = 2, gutter: int = 16, title_px: int = 32) -> bytes:
+    """The report's render pairs as one PNG: ``per_row`` pairs (success left, failure right) a
+    row, ``gutter`` px apart, each under a ``title_px`` px title (annotation-free hands in
+    green), a missing render left grey with a note. ``pairs``: (title, success PNG | None,
+    failure PNG | None, annotation_free). Each render keeps its pixel size: the image is
+    ``per_row · 2 · size + (per_row − 1) · gutter`` px wide (fewer pairs: fewer columns)."""
+    import matplotlib.image as mpimg
+
+    plt = _plt()
+    if not pairs:
+        raise ValueError("render_grid needs at least one pair")
+    imgs = [[None if p is None else mpimg.imread(io.BytesIO(p), format="png") for p in pr[1:3]]
+            for pr in pairs]
+    sizes = [i.shape[0] for row in imgs for i in row if i is not None]
+    size = sizes[0] if sizes else 240
+    cols = min(per_row, len(pairs))
+    rows = -(-len(pairs) // cols)
+    W = cols * 2 * size + (cols - 1) * gutter
+    H = rows * (size + title_px) + (rows - 1) * gutter
+    fig = plt.figure(figsize=(W / 100, H / 100), dpi=100)
+
+    def box(x: float, y: float, w: float, h: float) -> tuple[float, float, float, float]:
+        """Pixel box (left, top, width, height) → figure fractions (left, bottom, w, h)."""
+        return x / W, 1 - (y + h) / H, w / W, h / H
+
+    for k, ((title, _, _, free), pair) in enumerate(zip(pairs, imgs)):
+        r, c = divmod(k, cols)
+        x0, y0 = c * (2 * size + gutter), r * (size + title_px + gutter)
+        fig.text((x0 + size) / W, 1 - (y0 + title_px / 2) / H, title, ha="center",
+                 va="center", fontsize=10, color=GREEN if free else "#1f2328")
+        for j, (img, kind) in enumerate(zip(pair, ("success", "failure"))):
+            ax = fig.add_axes(box(x0 + j * size, y0 + title_px, size, size))
+            ax.set_axis_off()
+            if img is None:
+                ax.imshow(np.full((size, size, 3), 0.96))
+                ax.text(size / 2, size / 2, f"no {kind}", ha="center", va="center",
+                        color=GREY, fontsize=9)
+            else:
+                ax.imshow(img)
+            ax.text(6, size - 8, kind, color=GREEN if kind == "success" else ORANGE,
+                    fontsize=8, va="bottom")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
     return buf.getvalue()

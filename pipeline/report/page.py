@@ -1,5 +1,7 @@
-"""The report: one self-contained HTML page (images embedded as data URIs, no script from
-elsewhere, opens without a server) with the paper-style tables, the plots and grasp renders.
+"""The report: one self-contained HTML page (images and 3D scenes embedded as data URIs, the one
+script it runs inlined, nothing fetched: it opens without a server or a network) with the
+paper-style tables, the plots and grasp renders — each render pair also as an interactive 3D
+scene (a GLB in a ``<model-viewer>`` element, :mod:`pipeline.report.scene3d`).
 
 Input is the evaluation's rows table (``pairs.parquet``: one row per hand × object | ``all`` ×
 condition, :mod:`pipeline.evaluation.run`), the plots (PNG bytes) and the renders; every number
@@ -14,6 +16,8 @@ import math
 from dataclasses import dataclass, field
 
 import pyarrow as pa
+
+from pipeline.report.scene3d import viewer_script
 
 PROTOCOL_NOTES = (
     "Simulator: pybullet (Bullet 3, p.DIRECT), not Isaac Gym (PhysX). The protocol is D(R,O)'s: "
@@ -32,13 +36,15 @@ PROTOCOL_NOTES = (
 @dataclass
 class Render:
     """A grasp pair to show: one successful and one failed grasp of a hand on an object
-    (PNG bytes; None when there is none of that kind)."""
+    (PNG bytes; None when there is none of that kind), and both as one 3D scene (GLB bytes,
+    success left, failure right; None: no 3D view)."""
 
     hand: str
     object_id: str
     annotation_free: bool
     success: bytes | None
     failure: bytes | None
+    scene: bytes | None = None
 
 
 @dataclass
@@ -174,6 +180,9 @@ th:first-child, td:first-child { text-align: left; } th { background: #f6f8fa; }
 .render.free-hand { border-color: #4caf50; background: #f3fbf4; }
 .render img { width: 240px; height: 240px; display: inline-block; }
 .render p { margin: .2rem 0; font-size: .82rem; } .notes { font-size: .86rem; color: #57606a; }
+.render model-viewer { display: block; width: 484px; height: 260px; background: #f6f8fa;
+                       border-radius: 4px; margin-top: .3rem; }
+.render .hint { color: #57606a; font-size: .75rem; }
 """
 
 CHECK_SCRIPT = """
@@ -182,7 +191,30 @@ window.addEventListener('load', function () {
   for (var i = 0; i < imgs.length; i++) { if (imgs[i].complete && imgs[i].naturalWidth > 0) ok++; }
   document.body.setAttribute('data-images-loaded', ok + '/' + imgs.length);
 });
+(function () {
+  var scenes = document.querySelectorAll('model-viewer');
+  function count() {
+    var ok = 0;
+    for (var i = 0; i < scenes.length; i++) { if (scenes[i].loaded) ok++; }
+    document.body.setAttribute('data-scenes-loaded', ok + '/' + scenes.length);
+  }
+  for (var i = 0; i < scenes.length; i++) {
+    scenes[i].addEventListener('load', count);
+    scenes[i].addEventListener('error', function (e) {
+      document.body.setAttribute('data-scene-error', JSON.stringify(e.detail || {}));
+    });
+  }
+  count();
+})();
 """
+
+
+def _scene(glb: bytes, alt: str) -> str:
+    data = base64.b64encode(glb).decode()
+    return (f'<model-viewer alt="{html.escape(alt)}" src="data:model/gltf-binary;base64,{data}" '
+            'camera-controls interaction-prompt="none" loading="eager" shadow-intensity="0.5" '
+            'camera-orbit="-35deg 65deg auto"></model-viewer>'
+            '<p class="hint">3D: drag to turn, scroll to zoom — success left, failure right</p>')
 
 
 def build_page(inputs: ReportInputs) -> str:
@@ -205,14 +237,19 @@ def build_page(inputs: ReportInputs) -> str:
                            f'<p>no {kind} grasp</p>'
                            for kind, png in (("success", r.success), ("failure", r.failure)))
             tag = ' <span class="free">annotation-free</span>' if r.annotation_free else ""
+            scene = _scene(r.scene, f"{r.hand} on {r.object_id}: 3D") if r.scene else ""
             cards.append(f'<div class="render{" free-hand" if r.annotation_free else ""}">'
                          f"<p><b>{html.escape(r.hand)}</b>{tag} on {html.escape(r.object_id)}"
-                         f" — left: success, right: failure</p>{imgs}</div>")
+                         f" — left: success, right: failure</p>{imgs}{scene}</div>")
         parts.append('<h2>Sampled grasps</h2><div class="renders">' + "".join(cards) + "</div>")
     parts.append("<h2>Per object</h2>" + pair_table(inputs.rows, inputs.main))
     parts.append("<h2>Simulator protocol</h2>" + "".join(
         f'<p class="notes">{html.escape(n)}</p>' for n in PROTOCOL_NOTES))
     body = "\n".join(parts)
+    viewer = ""
+    if any(r.scene for r in inputs.renders):
+        # the vendored viewer, inlined (it holds no "</script" to end the element early)
+        viewer = "<script>" + viewer_script().replace("</script", "<\\/script") + "</script>\n"
     return (f'<!doctype html>\n<html lang="en"><head><meta charset="utf-8">'
             f"<title>{html.escape(inputs.title)}</title><style>{STYLE}</style></head>"
-            f"<body>\n{body}\n<script>{CHECK_SCRIPT}</script></body></html>\n")
+            f"<body>\n{body}\n{viewer}<script>{CHECK_SCRIPT}</script></body></html>\n")

@@ -51,13 +51,19 @@ def display_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return simplify(mesh, DISPLAY_FACES)
 
 
+def grasp_link_poses(kin: HandKinematics, q: np.ndarray, root_pose: np.ndarray) -> np.ndarray:
+    """(L, 4, 4) float64 token-link poses of a grasp in the object frame: q (J,) canonical
+    order, root_pose (4, 4) object frame."""
+    with torch.no_grad():
+        return kin.link_poses(torch.as_tensor(q, dtype=kin.dtype)[None],
+                              torch.as_tensor(root_pose, dtype=kin.dtype)[None])[0].double().numpy()
+
+
 def posed_hand(meshes: HandMeshes, kin: HandKinematics, q: np.ndarray, root_pose: np.ndarray
                ) -> list[trimesh.Trimesh]:
     """The hand's link meshes at a grasp, object frame (one per link with geometry): q (J,)
     canonical order, root_pose (4, 4) object frame."""
-    with torch.no_grad():
-        T = kin.link_poses(torch.as_tensor(q, dtype=kin.dtype)[None],
-                           torch.as_tensor(root_pose, dtype=kin.dtype)[None])[0].double().numpy()
+    T = grasp_link_poses(kin, q, root_pose)
     parts = []
     for m, Tl in zip(meshes.meshes, T):
         if m is not None:
