@@ -320,6 +320,16 @@ def test_bad_input_exits_2_with_one_line(project, tmp_path):
         in_project(root, "view", "--hand", "nope"), "hands.zarr")
 
 
+def test_without_viser_the_command_says_how_to_install_it(project, monkeypatch):
+    import pipeline.view
+
+    monkeypatch.setitem(sys.modules, "viser", None)             # `import viser` fails
+    monkeypatch.delitem(sys.modules, "pipeline.view.server")
+    monkeypatch.delattr(pipeline.view, "server")
+    line = assert_one_error(in_project(project["root"], "view", project["synth"]), "viser")
+    assert 'pip install -e ".[view]"' in line
+
+
 def test_view_prints_its_url_serves_and_stops_on_ctrl_c(project):
     root = project["root"]
     env = {**os.environ, "PYTHONPATH": str(REPO), "SOMO_ROOT": str(root)}
