@@ -11,7 +11,7 @@ import pytest
 
 COMMANDS = ["", "hands", "hands check", "hands build", "hands generate", "objects build",
             "import", "export", "grasps validate", "prior", "augment", "filter",
-            "encoder pretrain", "encoder load", "embed"]
+            "encoder pretrain", "encoder load", "embed", "view"]
 # every help page from the real entry point (``somo-data`` = stages.cli:main), in one process
 SCRIPT = """
 import contextlib, io, json, sys

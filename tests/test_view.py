@@ -244,6 +244,18 @@ def test_filtered_grasps_show_verdicts_settled_hands_and_conditions(project, fmt
                 tuple(int(c * 255) for c in color)
         assert {r.condition for r in recs} == {s.removeprefix("evaluate:") for s in
                                                table.column("source").to_pylist()}
+        # a see-through object (the penetration points inside it show), the grasp framed
+        viewer.object_opacity.value = 0.5
+        assert viewer.nodes["/object"].opacity == 0.5
+        assert viewer.handles["/object"].opacity == pytest.approx(0.5)
+        viewer.frame_current()
+        pts = np.concatenate(
+            [n.vertices @ n.pose[:3, :3].T + n.pose[:3, 3] if hasattr(n, "vertices")
+             else np.asarray(n.points).reshape(-1, 3) for n in viewer.nodes.values()])
+        cam = viewer.server.initial_camera
+        np.testing.assert_allclose(cam.look_at, (pts.min(0) + pts.max(0)) / 2, atol=1e-5)
+        assert np.linalg.norm(np.asarray(cam.position) - cam.look_at) > \
+            np.linalg.norm(pts.max(0) - pts.min(0)) / 2         # outside the scene
     finally:
         viewer.stop()
     if fmt == "synth+filter":

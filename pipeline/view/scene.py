@@ -5,7 +5,7 @@ Every node is named by a scene path (``/object``, ``/hand/<link>``, ``/predicted
 frame** (the object mesh's coordinates, m; for a prior sample, the frame of the hand's root at
 the origin), and an RGB colour in [0, 1] with an opacity. Nodes:
 
-- ``/object``: the object mesh at identity;
+- ``/object``: the object mesh at identity (translucent with ``object_opacity`` < 1);
 - ``/hand/<link>``: each token link with geometry at its FK pose of the stored grasp (q as
   stored, root pose), coloured by the grasp's verdict (:func:`pipeline.view.records.verdict`);
 - sampled grasps (files with ``link_pose_pred``): ``/predicted/<link>`` each link's mesh at the
@@ -102,6 +102,7 @@ class SceneOptions:
     settled: bool = False
     contact_tolerance: float = 0.002
     penetration_tolerance: float = 0.005
+    object_opacity: float = 1.0            # < 1: see the penetration points inside the object
 
 
 def node_name(link: str) -> str:
@@ -120,8 +121,8 @@ def link_nodes(prefix: str, hand: HandAssets, poses: np.ndarray, color: RGB,
     return out
 
 
-def object_node(obj: ObjectAssets) -> MeshNode:
-    return MeshNode("/object", obj.vertices, obj.faces, np.eye(4), OBJECT_COLOR)
+def object_node(obj: ObjectAssets, opacity: float = 1.0) -> MeshNode:
+    return MeshNode("/object", obj.vertices, obj.faces, np.eye(4), OBJECT_COLOR, opacity)
 
 
 def contact_points(hand: HandAssets, obj: ObjectAssets, poses: np.ndarray,
@@ -144,7 +145,7 @@ def grasp_nodes(rec: GraspRecord, hand: HandAssets, obj: ObjectAssets,
     options = options or SceneOptions()
     poses = hand.link_poses(rec.q, rec.root_pose)
     color = VERDICT_COLORS[verdict(rec, options.penetration_tolerance)]
-    nodes: list[Node] = [object_node(obj)]
+    nodes: list[Node] = [object_node(obj, options.object_opacity)]
     nodes += link_nodes("/hand", hand, poses, color)
     if options.predicted and rec.link_pose_pred is not None:
         pred = vec_to_pose(torch.as_tensor(rec.link_pose_pred, dtype=torch.float64)).numpy()

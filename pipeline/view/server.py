@@ -110,16 +110,28 @@ class SceneView:
                     n.name, n.points, colors=n.color, thickness=0.0008)
         self.nodes[n.name] = n
 
-    def frame(self, bounds: np.ndarray) -> None:
-        """Point the initial camera at the centre of ``bounds`` (2, 3) from +x −y +z, at a
-        distance that fits them."""
+    def frame(self, bounds: np.ndarray, *, clients: bool = False) -> None:
+        """Point the camera at the centre of ``bounds`` (2, 3) from +x −y +z, at a distance
+        that fits them: the initial camera (new pages, "reset view"), and with ``clients``
+        every open page's too."""
         center = bounds.mean(axis=0)
         radius = max(float(np.linalg.norm(bounds[1] - bounds[0])) / 2, 0.02)
         d = np.array([1.0, -0.8, 0.7])
+        eye = center + d / np.linalg.norm(d) * radius * 1.9
         cam = self.server.initial_camera
-        cam.look_at = center
-        cam.position = center + d / np.linalg.norm(d) * radius * 2.6
-        cam.up = (0.0, 0.0, 1.0)
+        cam.look_at, cam.position, cam.up = center, eye, (0.0, 0.0, 1.0)
+        if clients:
+            for c in self.server.get_clients().values():
+                with c.atomic():          # position first: it drags look_at along
+                    c.camera.position = eye
+                    c.camera.look_at = center
+                    c.camera.up_direction = (0.0, 0.0, 1.0)
+
+    def frame_current(self) -> None:
+        """Frame what is drawn now, on every open page."""
+        with self.lock:
+            if self.nodes:
+                self.frame(node_bounds(list(self.nodes.values())), clients=True)
 
     def stop(self) -> None:
         with contextlib.redirect_stdout(io.StringIO()):
@@ -135,8 +147,9 @@ class GraspViewer(SceneView):
     """The grasps of one file, one at a time, on their object.
 
     GUI: hand / object / stable / condition choices (those the file has), a slider and
-    previous / next buttons over the grasps chosen, switches for the predicted links, contact
-    points and settled pose, and the grasp's numbers. ``chosen`` = the records the choices
+    previous / next buttons over the grasps chosen, a button that frames the grasp, switches for
+    the predicted links, contact points and settled pose, the object's opacity, and the grasp's
+    numbers. ``chosen`` = the records the choices
     select, ``current`` the one shown.
     """
 
@@ -164,6 +177,7 @@ class GraspViewer(SceneView):
                                           disabled=len(conditions) < 2)
         self.slider = gui.add_slider("grasp", min=0, max=1, step=1, initial_value=0)
         prev_, next_ = gui.add_button("previous"), gui.add_button("next")
+        gui.add_button("frame this grasp").on_click(lambda _: self.frame_current())
         self.show_pred = gui.add_checkbox(
             "predicted links", options.predicted,
             disabled=not any(r.link_pose_pred is not None for r in records))
@@ -171,6 +185,8 @@ class GraspViewer(SceneView):
         self.show_settled = gui.add_checkbox(
             "settled pose", options.settled,
             disabled=not any(r.q_settled is not None for r in records))
+        self.object_opacity = gui.add_slider("object opacity", min=0.1, max=1.0, step=0.05,
+                                             initial_value=options.object_opacity)
         self.info = gui.add_markdown("")
         gui.add_markdown(_legend())
         self.chosen: list[GraspRecord] = []
@@ -182,7 +198,7 @@ class GraspViewer(SceneView):
         for h in (self.hand, self.object, self.stable, self.condition):
             h.on_update(refilter)
         self.slider.on_update(lambda _: self.show(int(self.slider.value)))
-        for h in (self.show_pred, self.show_contacts, self.show_settled):
+        for h in (self.show_pred, self.show_contacts, self.show_settled, self.object_opacity):
             h.on_update(lambda _: self.show(int(self.slider.value)))
         prev_.on_click(lambda _: self.step(-1))
         next_.on_click(lambda _: self.step(+1))
@@ -221,6 +237,7 @@ class GraspViewer(SceneView):
             opts = SceneOptions(predicted=bool(self.show_pred.value),
                                 contacts=bool(self.show_contacts.value),
                                 settled=bool(self.show_settled.value),
+                                object_opacity=float(self.object_opacity.value),
                                 contact_tolerance=self.options.contact_tolerance,
                                 penetration_tolerance=self.options.penetration_tolerance)
             nodes = grasp_nodes(rec, self.assets.hand(rec.hand), self.assets.object(rec.object_id),
@@ -267,6 +284,7 @@ class PriorViewer(SceneView):
                                      initial_value=min(max(start, 0), n - 1),
                                      disabled=n < 2)
         prev_, next_ = gui.add_button("previous"), gui.add_button("next")
+        gui.add_button("frame this sample").on_click(lambda _: self.frame_current())
         self.info = gui.add_markdown("")
         self.slider.on_update(lambda _: self.show(int(self.slider.value)))
 
