@@ -3,7 +3,8 @@ one grasp (or prior sample) at a time, and GUI controls to choose it.
 
 Imported only by ``somo-data view`` (viser is the optional ``view`` extra). Scene frame = the
 object frame, z up, metres. A node whose geometry arrays and look are those already drawn under
-its name is moved, not sent again (stepping through grasps of one object resends only poses).
+its name is moved, not sent again (stepping through one hand's grasps of one object with one
+verdict sends only poses).
 """
 
 from __future__ import annotations
@@ -149,8 +150,8 @@ class GraspViewer(SceneView):
     GUI: hand / object / stable / condition choices (those the file has), a slider and
     previous / next buttons over the grasps chosen, a button that frames the grasp, switches for
     the predicted links, contact points and settled pose, the object's opacity, and the grasp's
-    numbers. ``chosen`` = the records the choices
-    select, ``current`` the one shown.
+    numbers. The GUI's state is the server's: every open page shows the same grasp.
+    ``chosen`` = the records the choices select, ``current`` the one shown.
     """
 
     def __init__(self, records: list[GraspRecord], assets: Assets, *, title: str,
