@@ -1,4 +1,5 @@
-"""``somo-data hands …``: list, check, build (the ``hands`` DVC stage) and generate hands."""
+"""``somo-data hands …``: list, check, build (the ``hands`` DVC stage), generate hands and make
+design variants of any hand."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from pipeline.hands.store import write_hands
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 app = typer.Typer(no_args_is_help=True, help="Robot hands: list, check, build the hands store, "
-                                             "generate procedural hands.")
+                                             "generate procedural hands, make design variants.")
 
 DirOpt = Annotated[Optional[Path], typer.Option("--dir", help="hands folder [params: hands.dir]")]
 
@@ -50,6 +51,11 @@ def _report(rec: HandRecord) -> list[str]:
     h = rec.hand
     lines = [f"hand {h.name}: {h.source.urdf_path}",
              f"  DOF {h.n_dof} independent / {h.n_joints} stored joints, {len(h.mimic)} mimic",
+             *([f"  variant of {h.source.options.parent.get('name', '?')} "
+                f"({h.source.options.parent.get('folder', '?')}): "
+                + "; ".join(", ".join(f"{k} {v}" for k, v in e.items())
+                            for e in h.source.options.edits)]
+               if h.source.options.parent else []),
              f"  root link {h.root_link}"
              + (f" (6 virtual root joints removed: {', '.join(h.virtual_root.joint_names)})"
                 if h.virtual_root else ""),
@@ -178,3 +184,60 @@ def generate(preset: Annotated[str, typer.Argument(
     except (ValueError, IndexError) as e:
         raise HandFolderError(str(e), path=target, fix="change the generator options") from None
     echo(f"wrote {urdf}")
+
+
+@app.command("variant")
+@reports_errors
+def variant(urdf_folder: Annotated[Path, typer.Argument(
+                help="the hand folder (or .urdf file) the variant is made from")],
+            out: Annotated[Path, typer.Option(help="the variant's hand folder (created)")],
+            remove_finger: Annotated[Optional[list[str]], typer.Option(
+                help="drop the chain from this link down (repeatable; a finger's base link "
+                     "removes the finger)")] = None,
+            shorten_fingers: Annotated[bool, typer.Option(
+                help="one link less on every (chosen) finger")] = False,
+            lengthen_fingers: Annotated[bool, typer.Option(
+                help="one link more on every (chosen) finger")] = False,
+            keep_thumb: Annotated[bool, typer.Option(
+                help="leave the thumb out of --shorten/--lengthen-fingers and --scale-links")]
+            = False,
+            scale_links: Annotated[Optional[float], typer.Option(
+                help="scale the (chosen) fingers' links: geometry, lengths, inertia")] = None,
+            finger: Annotated[Optional[list[str]], typer.Option(
+                help="choose the fingers through this link (repeatable) [default: every "
+                     "finger]")] = None,
+            name: Annotated[Optional[str], typer.Option(
+                help="robot name (default: the folder name)")] = None,
+            overwrite: Annotated[bool, typer.Option(help="replace an existing folder")] = False,
+            ) -> None:
+    """Write a design variant of any hand, by structure (no names looked up).
+
+    A finger is a chain from the palm (the first link where the hand branches into two or more
+    moving sub-trees) to a leaf with at least one moving joint. The thumb is the finger
+    farthest from the others: the mean position of its moving joints (all joints at 0) has the
+    largest mean distance to the other fingers'. Shortening removes the link between a
+    finger's last two moving joints with the last joint (the rest of the finger hangs from the
+    previous link by the removed link's joint, the rotations of the joint origins composed,
+    the removed link's length dropped); lengthening repeats that link (same mesh, joint limits
+    and mimic) as a straight continuation. Edits apply as removals, then shorten / lengthen,
+    then scale. The output folder copies the hand's files, holds the edited URDF and a
+    hand.yaml naming the parent and the edits.
+    """
+    from pipeline.hands.urdf import parse_urdf
+    from pipeline.hands.variant_folder import write_variant
+    from pipeline.hands.variants import VariantEdits, make_variant
+    root, _ = context()
+    src = user_path(urdf_folder, root)
+    hand = load_hand(src)
+    edits = VariantEdits(tuple(remove_finger or ()), shorten_fingers, lengthen_fingers,
+                         keep_thumb, scale_links, tuple(finger or ()))
+    v = make_variant(hand, parse_urdf(hand.source.urdf_path), edits)
+    target = user_path(out, root)
+    urdf = write_variant(hand, v, target, name=name, overwrite=overwrite,
+                         parent_label=str(urdf_folder))
+    new = load_hand(target)
+    echo(f"wrote {urdf}")
+    echo(f"  {hand.name} → {new.name}: DOF {hand.n_dof} → {new.n_dof}, joints {hand.n_joints} "
+         f"→ {new.n_joints}, token links {len(hand.token_links)} → {len(new.token_links)}")
+    for e in v.log:
+        echo("  " + ", ".join(f"{k}: {val}" for k, val in e.items()))

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-COMMANDS = ["", "hands", "hands check", "hands build", "hands generate", "objects build",
-            "import", "export", "grasps validate", "prior", "augment", "filter",
+COMMANDS = ["", "hands", "hands check", "hands build", "hands generate", "hands variant",
+            "objects build", "import", "export", "grasps validate", "prior", "augment", "filter",
             "encoder pretrain", "encoder load", "embed"]
 # every help page from the real entry point (``somo-data`` = stages.cli:main), in one process
 SCRIPT = """

@@ -10,6 +10,11 @@ folder ships a left and a right hand).
     urdf: robots/my_hand.urdf     # which URDF, relative to the hand folder
     root: palm                    # the hand root link (links above it become the root pose)
     exclude_links: [stand]        # links kept for kinematics but not as shape tokens
+    parent: {name: allegro, folder: ..., content_hash: ...}   # a design variant's parent hand
+    edits: [{remove_finger: link_4.0, ...}]                    # … and what was changed
+
+``parent`` and ``edits`` are written by ``somo-data hands variant``; they are read (``hands
+check`` prints them) and play no part in the kinematics.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import yaml
 from pipeline.core.errors import HandFolderError
 
 HAND_YAML = "hand.yaml"
-_KEYS = {"urdf", "root", "exclude_links"}
+_KEYS = {"urdf", "root", "exclude_links", "parent", "edits"}
 
 
 @dataclass(frozen=True)
@@ -31,6 +36,8 @@ class HandOptions:
     urdf: str | None = None
     root: str | None = None
     exclude_links: tuple[str, ...] = ()
+    parent: dict | None = None          # a variant's parent hand (name, folder, content_hash)
+    edits: tuple[dict, ...] = ()        # a variant's edits, in the order applied
 
 
 @dataclass(frozen=True)
@@ -64,7 +71,15 @@ def read_options(path: Path) -> HandOptions:
         if raw.get(k) is not None and not isinstance(raw[k], str):
             raise HandFolderError(f"hand.yaml {k} must be a string", path=path,
                                   fix=f"write {k}: NAME")
-    return HandOptions(raw.get("urdf"), raw.get("root"), tuple(ex))
+    parent = raw.get("parent")
+    if parent is not None and not isinstance(parent, dict):
+        raise HandFolderError("hand.yaml parent must be a mapping (name, folder, content_hash)",
+                              path=path, fix="write parent: {name: HAND, folder: PATH}")
+    edits = raw.get("edits") or []
+    if not isinstance(edits, list) or not all(isinstance(e, dict) for e in edits):
+        raise HandFolderError("hand.yaml edits must be a list of mappings", path=path,
+                              fix="write edits: [{remove_finger: LINK}, ...]")
+    return HandOptions(raw.get("urdf"), raw.get("root"), tuple(ex), parent, tuple(edits))
 
 
 def locate(path: str | Path, name: str | None = None) -> HandSource:

@@ -222,9 +222,17 @@ def read_urdf_text(path: Path) -> tuple[str, list[str]]:
     return text, warnings
 
 
-def _parse_xml(text: str, path: Path | None) -> tuple[etree._Element, list[str]]:
-    parser = etree.XMLParser(remove_comments=True, remove_pis=True, resolve_entities=False,
-                             no_network=True, huge_tree=False)
+def parse_xml(text: str, path: Path | None, *, keep_comments: bool = False
+              ) -> etree._Element:
+    """URDF text → its lxml root element, with the stray-closing-tag repair (comments dropped
+    unless ``keep_comments``: what an editor of the file wants). Raises :class:`URDFError`."""
+    return _parse_xml(text, path, keep_comments=keep_comments)[0]
+
+
+def _parse_xml(text: str, path: Path | None, *, keep_comments: bool = False
+               ) -> tuple[etree._Element, list[str]]:
+    parser = etree.XMLParser(remove_comments=not keep_comments, remove_pis=True,
+                             resolve_entities=False, no_network=True, huge_tree=False)
     try:
         return etree.fromstring(text, parser=parser), []
     except etree.XMLSyntaxError as e:
