@@ -395,6 +395,7 @@ stages:
       - objects.store
       - train.dir
       - evaluate.dir
+      - design.dir
       - report
     outs:
       - artifacts/report/index.html

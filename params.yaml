@@ -178,3 +178,21 @@ report:                        # one self-contained HTML page (pipeline/report/)
   out: artifacts/report/index.html
   renders_per_hand: 2          # held-out objects rendered per hand (a success and a failure each)
   render_size: 240             # pixels
+
+design:                        # the hand-design study (`somo-data design`, SOMO Appendix C; not a DVC
+                               # stage): variants of one hand, trained through the prior path only by
+                               # fine-tuning the current model, evaluated on the held-out objects
+  dir: artifacts/design        # hands/<base>__<name>/ variant folders, hands.zarr, prior/, embed/,
+                               # train/, evaluate/, table.csv, design.json (the project's stores are
+                               # only read)
+  base: data/hands/gen_four_finger   # the hand folder (any URDF folder) the variants are made from
+  base_annotation_free: true   # the base hand in the prior path only too, like its variants
+  variants:                    # name → edits: the `hands variant` options in snake case
+    no_middle: {remove_finger: finger1_abduct_link}
+    no_index: {remove_finger: finger0_abduct_link}
+    short: {shorten_fingers: true}
+    long: {lengthen_fingers: true}
+    short_keep_thumb: {shorten_fingers: true, keep_thumb: true}
+  init_from: artifacts/train/model.safetensors   # the model fine-tuned (the train stage's)
+  steps: 1000                  # fine-tuning steps (the rest as train.config)
+  n: 8                         # grasps per hand × held-out object

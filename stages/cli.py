@@ -5,6 +5,7 @@ from __future__ import annotations
 import typer
 
 from stages import augment as augment_stage
+from stages import design as design_stage
 from stages import embed as embed_stage
 from stages import encoder as encoder_stage
 from stages import evaluate as evaluate_stage
@@ -32,6 +33,7 @@ app.command("sample")(sample_stage.sample)
 app.command("evaluate")(evaluate_stage.evaluate_model)
 app.command("loo")(evaluate_stage.gather_loo)
 app.command("report")(report_stage.report)
+app.command("design")(design_stage.design)
 
 
 METAVARS = {"str": "TEXT", "int": "INTEGER", "float": "FLOAT", "Path": "PATH", "bool": ""}

@@ -4,7 +4,9 @@ Reads the evaluation (``evaluate.dir``: ``pairs.parquet``, ``grasps/``, ``metric
 ``timings.json``), the training runs' losses and checkpoints, the hands and objects stores
 (meshes for the renders) and writes ``report.out`` (``artifacts/report/index.html``): the
 paper-style tables, the plots and, per hand, renders of a successful and a failed grasp on a few
-held-out objects (annotation-free hands tinted green).
+held-out objects (annotation-free hands tinted green). When a design study has run
+(``design.dir/table.csv``, written by ``somo-data design`` outside DVC), its table is shown too
+— the stage does not depend on it: run ``somo-data report`` again after a study.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ from pipeline.report.renders import (
     render_scene,
 )
 from pipeline.somo.checkpoint import read_model_info
+from pipeline.store.csv_tables import read_csv_table
+from schemas.design import DESIGN_TABLE
 from stages.common import context, echo, reports_errors, user_path
 
 
@@ -158,12 +162,24 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                        f"({timings.get('torch_threads', '?')} torch threads)",
              "seed": str(metrics["seed"])}
     loo_path = ev / "loo.json"
+    design_dir = param(params, "design.dir", Path, root=root)
+    design_rows, design_note = None, ""
+    if (design_dir / "table.csv").is_file():
+        design_rows = read_csv_table(design_dir / "table.csv", DESIGN_TABLE).to_pylist()
+        summary = design_dir / "design.json"
+        if summary.is_file():
+            d = json.loads(summary.read_text())
+            design_note = (f"Base hand {d['base_hand']} ({d['base']}); fine-tuned {d['steps']} "
+                           f"steps from {d['init_from']}; {d['n']} grasps per hand × "
+                           f"{len(d['objects'])} held-out objects; "
+                           f"{d['seconds']['total']:.0f} s on {d['device']} (somo-data design).")
     page = build_page(ReportInputs(
         title="SOMO on held-out objects", rows=rows_t, main=main, scale=scale, plots=plots,
         renders=rend, loo=json.loads(loo_path.read_text()) if loo_path.is_file() else None,
         loo_note="Not run here: train one model per withheld hand — dvc exp run --queue -S "
                  "'train.annotation_free=[HAND]' for each hand, dvc queue start, then "
-                 "dvc exp show --json > FILE; somo-data loo FILE (README: Leave-one-out)."))
+                 "dvc exp show --json > FILE; somo-data loo FILE (README: Leave-one-out).",
+        design=design_rows, design_note=design_note))
     with atomic_path(dst) as tmp:
         tmp.write_text(page, encoding="utf-8")
     echo(f"report: {len(rows)} table rows, {len(plots)} plots, {len(rend)} render pairs → {dst}")

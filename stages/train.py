@@ -10,14 +10,11 @@ last resume state in ``train.resume_dir``.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import math
 import time
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import torch
 import typer
 from tqdm import tqdm
@@ -27,13 +24,20 @@ from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
 from pipeline.core.params import config_from_params, param, string_list
 from pipeline.core.paths import relative_to_root
-from pipeline.hands.store import read_hand
 from pipeline.objects.store import open_objects_store
 from pipeline.somo.checkpoint import check_compatible, load_model, save_model
 from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
 from pipeline.somo.dataset import build_training_set, split_objects
 from pipeline.somo.denoiser import count_parameters
-from pipeline.somo.train import LOG_COLUMNS, train
+from pipeline.somo.run_records import (
+    checkpoint_meta,
+    file_digest,
+    loss_tail,
+    losses_tsv,
+    run_key,
+    training_metrics,
+)
+from pipeline.somo.train import train
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
@@ -106,12 +110,9 @@ def train_model(
         raise ParamsError(f"the denoiser's link_latent {model_cfg.link_latent} differs from the "
                           f"embeddings' {data.hands[0].latent.shape[1]}",
                           path=root / "params.yaml", fix="set train.overrides.link_latent")
-    init_digest = hashlib.sha256(init_path.read_bytes()).hexdigest() if init_path else None
-    run = {"denoiser": model_cfg.to_dict(), "diffusion": diffusion.to_dict(),
-           "train": cfg.to_dict(), "data": data.digest(), "init": init_digest,
-           "device": dev.type}
-    run_key = hashlib.sha256(json.dumps(run, sort_keys=True).encode()).hexdigest()
-    resume = param(params, "train.resume_dir", Path, root=root) / f"{run_key[:24]}.safetensors"
+    init_digest = file_digest(init_path) if init_path else None
+    key = run_key(model_cfg, diffusion, cfg, data, init_digest, dev.type)
+    resume = param(params, "train.resume_dir", Path, root=root) / f"{key[:24]}.safetensors"
 
     counts = data.counts()
     echo(f"train: {len(data.gt_hand)} GT grasps on {len(split.train)} training objects "
@@ -129,47 +130,23 @@ def train_model(
         bar.set_postfix(loss=f"{losses['loss']:.4f}", refresh=False)
         bar.update(0)
 
-    result = train(data, model_cfg, diffusion, cfg, checkpoint=resume, run_key=run_key,
+    result = train(data, model_cfg, diffusion, cfg, checkpoint=resume, run_key=key,
                    device=dev, init_weights=init_weights, on_step=on_step)
     bar.close()
     if result.resumed_from:
         echo(f"  resumed at step {result.resumed_from} ({resume.name})")
 
-    hands_meta = {}
-    for i, h in enumerate(data.hands):
-        sh = read_hand(hands_store, h.name)
-        hands_meta[h.name] = {"links": list(h.link_names), "gt": counts[h.name]["gt"],
-                              "prior": counts[h.name]["prior"] > 0,
-                              "annotation_free": h.name in annotation_free,
-                              "content_hash": sh.attrs["content_hash"]}
-    hist = result.history
-    tail = hist[-min(len(hist), 100):]
-    final = {c: float(np.nanmean(tail[:, k])) if np.isfinite(tail[:, k]).any() else None
-             for k, c in enumerate(LOG_COLUMNS) if c != "step"}
-    meta = {"train": cfg.to_dict(), "s_ref": data.s_ref, "hands": hands_meta,
-            "encoder_digest": encoder_digest, "data_digest": data.digest(),
-            "sources": data.sources, "train_objects": list(split.train),
-            "eval_objects": list(split.evaluate), "annotation_free": annotation_free,
-            "init_from": relative_to_root(init_path, root) if init_path else None,
-            "steps_per_epoch": result.steps_per_epoch, "device": dev.type}
+    meta = checkpoint_meta(data, cfg, result, hands_store=hands_store, split=split,
+                           annotation_free=annotation_free,
+                           init_from=relative_to_root(init_path, root) if init_path else None,
+                           device=dev.type)
     save_model(dst, result.model, diffusion, meta)
-    losses_path = out_d / LOSSES_FILE
-    header = list(LOG_COLUMNS) + [f"loss_{h}" for h in result.hands]
-    with atomic_path(losses_path) as tmp:
-        lines = ["\t".join(header)]
-        for row in hist:
-            lines.append("\t".join(str(int(v)) if k == 0 else ("" if math.isnan(v) else f"{v:.6g}")
-                                   for k, v in enumerate(row)))
-        tmp.write_text("\n".join(lines) + "\n")
-    metrics = {"steps": cfg.steps, "gt_grasps": int(len(data.gt_hand)),
-               "prior_hands": len(data.prior_poses), "parameters": count_parameters(result.model),
-               "seconds": round(result.seconds, 1), "loss_last100": final,
-               "per_hand_loss_last100": {
-                   h: (float(np.nanmean(tail[:, len(LOG_COLUMNS) + i]))
-                       if np.isfinite(tail[:, len(LOG_COLUMNS) + i]).any() else None)
-                   for i, h in enumerate(result.hands)}}
+    with atomic_path(out_d / LOSSES_FILE) as tmp:
+        tmp.write_text(losses_tsv(result))
     with atomic_path(out_d / METRICS_FILE) as tmp:
-        tmp.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps(training_metrics(data, cfg, result), indent=2, sort_keys=True)
+                       + "\n")
+    final = loss_tail(result)
     resume.unlink(missing_ok=True)
     echo(f"  {count_parameters(result.model):,} parameters; loss (last 100 steps) "
          f"{final['loss']:.4f}: GT {final['loss_gt'] if final['loss_gt'] is not None else '-'}, "

@@ -1,7 +1,7 @@
 """The code's floors: ``core → geometry → schemas → store → {hands, objects} → {grasps, synthesis,
-physics, shape} → somo → evaluation → report → stages → cli``. No import goes up a floor, packages import each other
-without cycles, no stage imports another stage, and no bench script or test imports a private
-name of the library."""
+physics, shape} → somo → evaluation → {design, report} → stages → cli``. No import goes up a
+floor, packages import each other without cycles, no stage imports another stage, and no bench
+script or test imports a private name of the library."""
 
 from __future__ import annotations
 
@@ -14,8 +14,8 @@ FLOORS = {
     "pipeline.core": 0, "pipeline.geometry": 1, "schemas": 2, "pipeline.store": 3,
     "pipeline.hands": 4, "pipeline.objects": 4,
     "pipeline.grasps": 5, "pipeline.synthesis": 5, "pipeline.physics": 5, "pipeline.shape": 5,
-    "pipeline.somo": 6, "pipeline.evaluation": 7, "pipeline.report": 8, "stages": 9,
-    "stages.cli": 10, "stages.launcher": 11,
+    "pipeline.somo": 6, "pipeline.evaluation": 7, "pipeline.design": 8, "pipeline.report": 8,
+    "stages": 9, "stages.cli": 10, "stages.launcher": 11,
 }
 
 

@@ -78,12 +78,32 @@ def manifest_table(records: list[HandRecord], project_root: Path) -> pa.Table:
     return pa.Table.from_pylist(rows, schema=HANDS_MANIFEST)
 
 
+def _stored_row(sh: StoredGroup) -> dict:
+    """The manifest row of a hand read back from a store."""
+    a = sh.attrs
+    return {"hand": sh.name, "urdf": a["urdf"], "content_hash": a["content_hash"],
+            "n_dof": len(a["dof_names"]), "n_joints": len(a["joint_names"]),
+            "n_mimic": len(a["mimic"]), "n_token_links": len(a["link_names"]),
+            "root_link": a["root_link"], "virtual_root": bool(a["virtual_root_joints"]),
+            "warnings": list(a["warnings"])}
+
+
 def write_hands(records: list[HandRecord], store: Path, manifest: Path, *,
-                project_root: Path) -> None:
-    """Write every hand to ``store`` and the manifest to ``manifest``, atomically each."""
-    write_store(store, HANDS_STORE, HAND_GROUP, "hands",
-                ((r.hand.name, *_group_payload(r, project_root)) for r in records))
-    write_manifest(manifest_table(records, project_root), HANDS_MANIFEST, manifest)
+                project_root: Path, keep: list[StoredGroup] | tuple[StoredGroup, ...] = ()
+                ) -> None:
+    """Write every hand to ``store`` and the manifest to ``manifest``, atomically each.
+    ``keep``: hands read from another store, written first, as they are (a study's store that
+    holds the project's hands beside new ones)."""
+    internal = ("schema", "schema_version")
+    groups = [(sh.name, dict(sh.arrays), {k: v for k, v in sh.attrs.items()
+                                          if k not in internal}) for sh in keep]
+    groups += [(r.hand.name, *_group_payload(r, project_root)) for r in records]
+    write_store(store, HANDS_STORE, HAND_GROUP, "hands", groups)
+    rows = manifest_table(records, project_root)
+    if keep:
+        rows = pa.concat_tables([pa.Table.from_pylist([_stored_row(sh) for sh in keep],
+                                                      schema=HANDS_MANIFEST), rows])
+    write_manifest(rows, HANDS_MANIFEST, manifest)
 
 
 class StoredHand(StoredGroup):

@@ -137,6 +137,20 @@ class VariantEdits:
             out["fingers"] = list(self.fingers)
         return out
 
+    def describe(self) -> str:
+        """The edits in the command line's words, e.g. ``remove_finger link_4.0`` or
+        ``shorten_fingers keep_thumb``."""
+        parts = [f"remove_finger {n}" for n in self.remove_fingers]
+        parts += [k for k, v in (("shorten_fingers", self.shorten),
+                                 ("lengthen_fingers", self.lengthen)) if v]
+        if self.scale is not None:
+            parts.append(f"scale_links {self.scale:g}")
+        if self.keep_thumb:
+            parts.append("keep_thumb")
+        if self.fingers:
+            parts.append("fingers " + ",".join(self.fingers))
+        return " ".join(parts)
+
     @property
     def empty(self) -> bool:
         return not (self.remove_fingers or self.shorten or self.lengthen

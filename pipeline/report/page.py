@@ -56,6 +56,8 @@ class ReportInputs:
     renders: list[Render] = field(default_factory=list)
     loo: list[dict] | None = None
     loo_note: str = ""
+    design: list[dict] | None = None      # the design study's table rows (schemas/design.py)
+    design_note: str = ""
 
 
 def _fmt(v, digits: int = 1) -> str:
@@ -156,6 +158,19 @@ def loo_table(loo: list[dict]) -> str:
                   "Leave-one-out: each hand trained without its grasps (SOMO Fig. 4)")
 
 
+def design_table(rows: list[dict]) -> str:
+    """SOMO Table I: the base hand and its variants, each trained through the prior path only,
+    on the held-out objects."""
+    body = [[html.escape(r["variant"]), html.escape(r["edit"]), str(r["dof"]), str(r["links"]),
+             str(r["n"]), _fmt(r["success_rate"]), _fmt(r["diversity"], 3), str(r["pf"]),
+             str(r["df"]), "–" if r["edit"] == "base" else f"{r['success_vs_base']:+.1f}"]
+            for r in rows]
+    return _table(["hand", "edit", "DOF", "links", "grasps", "Suc. %", "Div. rad", "PF", "DF",
+                   "Suc. vs base (pp)"], body,
+                  "Hand-design study: variants trained without grasp annotations, prior path "
+                  "only (SOMO Appendix C, Table I)")
+
+
 STYLE = """
 body { font-family: system-ui, -apple-system, Segoe UI, Helvetica, Arial, sans-serif;
        margin: 2rem auto; max-width: 1180px; color: #1f2328; padding: 0 1rem; }
@@ -195,6 +210,10 @@ def build_page(inputs: ReportInputs) -> str:
     parts.append("<h2>Leave-one-out</h2>")
     parts.append(loo_table(inputs.loo) if inputs.loo else
                  f'<p class="notes">{html.escape(inputs.loo_note)}</p>')
+    if inputs.design:
+        parts.append("<h2>Hand-design study</h2>" + design_table(inputs.design))
+        if inputs.design_note:
+            parts.append(f'<p class="notes">{html.escape(inputs.design_note)}</p>')
     if inputs.plots:
         parts.append('<h2>Plots</h2><div class="plots">' + "".join(
             _img(png, cap) for cap, png in inputs.plots.items()) + "</div>")
