@@ -31,7 +31,12 @@ from pipeline.core.atomic import atomic_path
 from pipeline.core.errors import InputError
 from pipeline.hands.model import HandModel, load_hand
 from pipeline.hands.prior import PriorConfig
-from pipeline.hands.prior_store import config_dict, config_hash, existing_hash, write_prior
+from pipeline.hands.prior_store import (
+    config_dict,
+    config_hash,
+    existing_hash,
+    write_prior,
+)
 from pipeline.hands.record import compute_hand_record
 from pipeline.hands.store import open_hands_store, read_hand, write_hands
 from pipeline.hands.urdf import parse_urdf
