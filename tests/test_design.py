@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 from cli import assert_ok, assert_one_error, in_project
-from somo_project import SPHERE, build_somo_project
+from somo_project import CYL, SPHERE, build_somo_project
 
 from pipeline.hands.generator import preset, write_hand
 from pipeline.hands.model import load_hand
@@ -143,5 +143,13 @@ def test_bad_study_parameters_exit_2_with_one_line(project):
         line = assert_one_error(in_project(project, "design", "--variant", "nope"),
                                 "params.yaml")
         assert "nope" in line
+        # the split changed since the model was trained: its held-out objects are not unseen
+        params.write_text(text)
+        p = yaml.safe_load(text)
+        p["train"]["eval_objects"] = [CYL]
+        params.write_text(yaml.safe_dump(p, sort_keys=False))
+        line = assert_one_error(in_project(project, "design"), "model.safetensors",
+                                require_fix=True)
+        assert "held-out objects" in line
     finally:
         params.write_text(text)

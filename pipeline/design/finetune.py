@@ -3,7 +3,8 @@
 The training set is the project's (the GT path: the stable grasps of the supervised hands on
 the training objects — so the conditional path keeps what it learned) with the study's hands
 store, prior and embeddings (the prior path: every hand, the variants and the base hand
-included), the base hand and every variant annotation-free. The weights start from
+included), the base hand and every variant annotation-free; the held-out objects must be the
+initial model's (otherwise it has trained on what the study evaluates on). The weights start from
 ``init_from`` (``train.init_from``'s mechanism: same denoiser and diffusion configuration);
 the training configuration is ``train.config`` with the study's step count. The checkpoint,
 ``losses.tsv`` and ``metrics.json`` are written as the ``train`` stage writes them; a killed
@@ -20,6 +21,7 @@ from pathlib import Path
 import torch
 
 from pipeline.core.atomic import atomic_path
+from pipeline.core.errors import InputError
 from pipeline.core.paths import relative_to_root
 from pipeline.somo.checkpoint import check_compatible, load_model, save_model
 from pipeline.somo.config import TrainConfig
@@ -59,6 +61,14 @@ def fine_tune(init_from: Path, *, grasps: Path | None, hands_store: Path, embed_
                               prior_dir=prior_dir, split=split, annotation_free=annotation_free,
                               prior_hands=prior_hands)
     base, info = load_model(init_from)
+    held_out = set(info.meta.get("eval_objects", []))
+    if held_out != set(split.evaluate):
+        raise InputError(f"the model was trained with other held-out objects "
+                         f"({sorted(held_out)[:5]}) than train.eval_objects / train.split_file "
+                         f"say now ({sorted(split.evaluate)[:5]}): its evaluation would not be "
+                         "on unseen objects", path=init_from,
+                         fix="retrain it with the current split (dvc repro), or restore the "
+                             "split it was trained with")
     check_compatible(info, init_from, link_latent=data.hands[0].latent.shape[1],
                      encoder_digest=data.sources["encoder_digest"])
     key = run_key(info.denoiser, info.diffusion, cfg, data, file_digest(init_from), device.type)
