@@ -468,6 +468,7 @@ def test_written_urdf_is_the_edited_structure(small_dir, tmp_path):
     assert [j.name for j in back.joints] == [j.name for j in v.robot.joints]
     for a, b in zip(back.joints, v.robot.joints):
         assert (a.parent, a.child, a.type, a.mimic) == (b.parent, b.child, b.type, b.mimic)
+        assert (a.lower, a.upper) == pytest.approx((b.lower, b.upper), rel=1e-12)
         np.testing.assert_allclose(a.origin, b.origin, atol=1e-12)
         np.testing.assert_allclose(a.axis, b.axis, atol=1e-12)
     for a, b in zip(back.links, v.robot.links):
@@ -639,3 +640,26 @@ def test_help_states_the_rules(project):
                   "--scale-links", "hand.yaml"):
         assert words in text, words
     assert os.fspath("--remove-finger") in text
+
+
+
+def test_scaling_a_finger_scales_its_inner_prismatic_limits_not_its_base_joint(tmp_path):
+    # two telescoping fingers on a palm: a revolute base joint, then a prismatic slide
+    d = tmp_path / "tele"
+    d.mkdir()
+    (d / "tele.urdf").write_text("\n".join([
+        '<robot name="tele">', _link("palm"), _link("p0"), _link("p1"), _link("q0"), _link("q1"),
+        _joint("jp0", "palm", "p0", "0.02 0 0.05"),
+        _joint("jp1", "p0", "p1", "0 0 0.03", axis="0 0 1", kind="prismatic"),
+        _joint("jq0", "palm", "q0", "-0.02 0 0.05"),
+        _joint("jq1", "q0", "q1", "0 0 0.03", axis="0 0 1", kind="prismatic"), "</robot>"]))
+    parent, _, child = variant_of(d, tmp_path / "big", VariantEdits(scale=1.5, fingers=("p1",)))
+    lo, hi = dict(zip(child.joint_names, child.lower)), dict(zip(child.joint_names, child.upper))
+    assert (lo["jp1"], hi["jp1"]) == pytest.approx((-0.75, 2.25))       # inside: × 1.5
+    assert (lo["jp0"], hi["jp0"]) == (-0.5, 1.5)                         # the base joint: not
+    assert (lo["jq1"], hi["jq1"]) == (-0.5, 1.5)                         # the other finger: not
+    written = parse_urdf(child.source.urdf_path)
+    assert (written.joint_map["jp1"].lower, written.joint_map["jp1"].upper) == \
+        pytest.approx((-0.75, 2.25))
+    np.testing.assert_allclose(written.joint_map["jp1"].origin[:3, 3], (0, 0, 0.045))
+    np.testing.assert_allclose(written.joint_map["jp0"].origin[:3, 3], (0.02, 0, 0.05))

@@ -71,8 +71,8 @@ def _update_joint(el: etree._Element, new: Joint, old: Joint | None) -> None:
         _set_origin(el, new.origin)
     if new.type != "fixed" and (old is None or not np.array_equal(new.axis, old.axis)):
         _child(el, "axis").set("xyz", " ".join(_num(v) for v in new.axis))
-    if new.type in ("revolute", "prismatic") and old is not None and \
-            (new.lower, new.upper) != (old.lower, old.upper):
+    if new.type in ("revolute", "prismatic") and \
+            (old is None or (new.lower, new.upper) != (old.lower, old.upper)):
         lim = _child(el, "limit")
         lim.set("lower", _num(new.lower))
         lim.set("upper", _num(new.upper))
