@@ -159,6 +159,87 @@ stages:
     outs:
       - artifacts/filter/grasps.parquet
 
+  # MultiDex-style growth: every stable grasp of the filter output perturbed grow.copies times
+  # and re-optimised (the augment library, from seeds); resumable like augment
+  # (artifacts/grow/.grasps.parquet.parts/).
+  grow:
+    cmd: somo-data grow
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/store
+      - pipeline/synthesis
+      - schemas
+      - stages/augment.py
+      - stages/common.py
+      - stages/grow.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - augment.synthesis
+      - grow
+    outs:
+      - artifacts/grow/grasps.parquet
+
+  # The grown grasps through the same stability test as the filter stage.
+  filter-grow:
+    cmd: somo-data filter --grasps ${grow.out} --out artifacts/filter_grow/grasps.parquet
+    deps:
+      - artifacts/grow/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - data/hands
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/physics
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/filter.py
+    params:
+      - hands.store
+      - hands.dir
+      - objects.store
+      - grow.out
+      - filter.chunk
+      - filter.dataset_mode
+      - filter.hull_vertices
+      - filter.simulator
+      - filter.protocol
+    outs:
+      - artifacts/filter_grow/grasps.parquet
+
+  # The dataset card: what the filtered dataset holds (report section; users read it first).
+  card:
+    cmd: somo-data card
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
+      - artifacts/hands.zarr
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/store
+      - schemas
+      - stages/card.py
+      - stages/common.py
+    params:
+      - hands.store
+      - card
+    outs:
+      - artifacts/filter/card.json
+
   # The frozen shape encoder. Its corpus (pipeline/shape/corpus.py) comes from pybullet_data and
   # the project's generators only, never from data/hands: adding a hand does not retrain it.
   # The corpus leaves out the evaluation objects and their near-duplicates (the encoder never
@@ -246,6 +327,7 @@ stages:
     cmd: somo-data train
     deps:
       - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - artifacts/prior
@@ -281,6 +363,7 @@ stages:
     cmd: somo-data train --prior-weight 0 --out-dir artifacts/train_noprior
     deps:
       - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - artifacts/prior

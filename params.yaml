@@ -85,6 +85,17 @@ filter:
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)
     max_penetration: 0.005     # m, a grasp starting deeper inside the object is never stable (D(R,O)'s depth check: 5 mm)
 
+grow:                          # MultiDex-style growth (stages/grow.py): stable grasps → perturbed, re-optimised copies
+  seeds: artifacts/filter/grasps.parquet   # its stable rows are the seeds
+  copies: 4                    # copies per seed (augment.synthesis.seed_* set the perturbation and schedule)
+  out: artifacts/grow/grasps.parquet       # tested by the filter-grow stage → artifacts/filter_grow/grasps.parquet
+
+card:                          # the dataset card (stages/card.py)
+  inputs:                      # the dataset's filter outputs, each grasp counted once
+    - artifacts/filter/grasps.parquet
+    - artifacts/filter_grow/grasps.parquet
+  out: artifacts/filter/card.json
+
 encoder:                       # the frozen shape encoder (TripoSG VAE architecture), pretrained locally
   preset: tiny                 # tiny | small | triposg (the released architecture, 28.5 M encoder parameters)
   overrides: {}                # EncoderConfig fields replacing the preset's (pipeline/shape/encoder.py)
@@ -124,7 +135,9 @@ train:                         # SOMO's denoiser (pipeline/somo/): GT path + mor
   dir: artifacts/train         # model.safetensors (weights + configuration + input digests),
                                # losses.tsv (loss per step: dvc plots), metrics.json (dvc metrics)
   resume_dir: .cache/train     # resume states of runs in progress (a killed run continues)
-  grasps: artifacts/filter/grasps.parquet  # its stable rows are the GT path ("" = prior only)
+  grasps:                      # the stable rows of these filter outputs are the GT path (each grasp once; [] = prior only)
+    - artifacts/filter/grasps.parquet
+    - artifacts/filter_grow/grasps.parquet
   split_file: ""               # {"train": [...], "validate": [...]} by object id; "" = eval_objects
   eval_objects:                # held out by shape: whole families the model (and the encoder's
     - somo+torus_4cm           # corpus) never see at any size; `train` refuses an evaluation

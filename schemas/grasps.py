@@ -84,7 +84,7 @@ GRASPS_SCHEMA = pa.schema([
 # Optional column groups: a grasps file may carry any of these after the required columns
 # (declared here once; readers check their types, writers keep this order).
 # The stability filter (`somo-data filter`, pipeline/physics/stability.py) adds FILTER_COLUMNS; grasp
-# synthesis (`somo-data augment`) adds ENERGY_COLUMNS.
+# synthesis (`somo-data augment`) adds ENERGY_COLUMNS; growth from seeds adds GROW_COLUMNS.
 N_PUSHES = 6
 FILTER_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
     (pa.field("stable", pa.bool_(), nullable=False),
@@ -158,8 +158,12 @@ SAMPLE_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
      "s per grasp of IK: the run's wall time, the hand's IK share spread over its grasps "
      "(sample + ik seconds, summed over a run's grasps, = its wall time)"),
 )
+GROW_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
+    (pa.field("seed_grasp_id", pa.string(), nullable=False),
+     "grasp_id of the stable grasp this one was grown from (grow / augment --from)"),
+)
 OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS + \
-    SAMPLE_COLUMNS
+    GROW_COLUMNS + SAMPLE_COLUMNS
 _OPTIONAL = {f.name: f for f, _ in OPTIONAL_COLUMNS}
 FILTER_COLUMN_NAMES = tuple(f.name for f, _ in FILTER_COLUMNS)
 ENERGY_COLUMN_NAMES = tuple(f.name for f, _ in ENERGY_COLUMNS)

@@ -27,7 +27,12 @@ import typer
 
 from pipeline.core.devices import default_workers, pick_device
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.executors import ADDRESS_HELP, EXECUTORS, INSTALL_FIX, executor_choice
+from pipeline.core.executors import (
+    ADDRESS_HELP,
+    EXECUTORS,
+    INSTALL_FIX,
+    executor_choice,
+)
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.provenance import package_version
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
@@ -67,6 +72,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     import pyarrow as pa
     from tqdm import tqdm
 
+    from pipeline.core.clock import process_tree_cpu
     from pipeline.grasps.store import read_grasps, write_grasps
     from pipeline.grasps.table import grasp_table, hand_meta, select_rows
     from pipeline.hands.store import read_hand, require_hands
@@ -83,7 +89,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         seeds_by_pair,
     )
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), process_tree_cpu()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)
     objects_store = param(params, "objects.store", Path, root=root)
@@ -100,6 +106,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     object_names = require_objects(object_id, objects_store)
 
     jobs: list[tuple[str, str, Any]] = []   # (hand, object, None | (root_pose, q))
+    seed_ids: dict[tuple[str, str], list[str]] = {}
     if from_file is not None:
         m = option_or_param(copies, params, "augment.copies", int, root=root)
         if m < 1:
@@ -111,7 +118,9 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         if missing:
             raise InputError(f"seed object(s) {missing[:5]} are not in the objects store",
                              path=src, fix="add them to data/objects/ and rerun objects build")
-        jobs = list(seeds_by_pair(seeds))
+        grouped = seeds_by_pair(seeds)
+        jobs = [(h, o, arrays) for h, o, arrays, _ in grouped]
+        seed_ids = {(h, o): ids for h, o, _, ids in grouped}
         fmt, n_per, label = "augment", m, f"{m} copies per seed"
     else:
         n_per = option_or_param(per_object, params, "augment.per_object", int, root=root)
@@ -147,13 +156,23 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     bar.close()
     version = package_version("augment/1")
     metas = {r.hand: hand_meta(read_hand(hands_store, r.hand)) for r in results}
+    def extra(r: PairResult) -> dict:
+        cols = energy_columns(r.result.energy)
+        if seed_ids:                         # grown: which stable grasp each copy came from
+            ids = np.asarray(seed_ids[(r.hand, r.object_id)], dtype=object)
+            cols["seed_grasp_id"] = ids[np.asarray(r.result.seed_index, np.int64)].tolist()
+        return cols
+
     table = pa.concat_tables([
         grasp_table(r.hand, r.object_id, r.result.root_pose, r.result.q,
                     source=f"augment:{fmt}", source_format=fmt, version=version,
-                    extra=energy_columns(r.result.energy)) for r in results])
+                    extra=extra(r)) for r in results])
+    cpu = process_tree_cpu() - c0
+    pair_cpu = float(np.nansum([r.cpu_seconds for r in results]))
     info = {"augment": {"mode": fmt, "seed": seed_, "n": n_per, "device": str(dev),
                         "synthesis": {f.name: getattr(cfg, f.name) for f in fields(cfg)},
-                        "from": str(from_file) if from_file else None}}
+                        "from": str(from_file) if from_file else None,
+                        "cpu_seconds": round(cpu, 2), "pair_cpu_seconds": round(pair_cpu, 2)}}
     write_grasps(table, dst, metas, extra=info)
     ResumeFolder.remove(parts.folder)
     e = {c: table.column(c).to_numpy() for c in table.column_names if c.startswith("energy_")}
@@ -165,4 +184,8 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     if e:
         echo("  median energies: " + ", ".join(f"{k[7:]} {np.median(v):.4g}"
                                                 for k, v in e.items()))
-    echo(f"  total {time.perf_counter() - t0:.1f} s")
+    n = table.num_rows
+    echo(f"  throughput: {n} grasps, {cpu:.1f} CPU-s this run on this machine (workers "
+         f"included; the pairs' own {pair_cpu:.1f}): {pair_cpu / max(n, 1):.3f} CPU-s per grasp, "
+         f"{60 * n / max(pair_cpu, 1e-9):.0f} grasps per CPU-minute; "
+         f"{time.perf_counter() - t0:.1f} s wall")

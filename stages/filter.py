@@ -23,7 +23,12 @@ import typer
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import default_workers
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.executors import ADDRESS_HELP, EXECUTORS, INSTALL_FIX, executor_choice
+from pipeline.core.executors import (
+    ADDRESS_HELP,
+    EXECUTORS,
+    INSTALL_FIX,
+    executor_choice,
+)
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.paths import relative_to_root
 from pipeline.physics.engines import SIMULATORS
@@ -62,6 +67,7 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     ones."""
     from tqdm import tqdm
 
+    from pipeline.core.clock import process_tree_cpu
     from pipeline.grasps.store import read_grasps, write_grasps
     from pipeline.grasps.table import select_rows
     from pipeline.hands.store import require_hands
@@ -70,7 +76,7 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     from pipeline.physics.pair_assets import PhysicsAssets
     from pipeline.physics.stability import PUSH_ORDER, Protocol, simulator_name
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), process_tree_cpu()
     root, params = context()
     src = user_path(grasps, root) if grasps is not None else param(params, "filter.input",
                                                                    Path, root=root)
@@ -143,9 +149,11 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     result = run.result
     extra = {k: v for k, v in meta.items() if k not in ("schema", "schema_version", "pose_repr",
                                                          "frames", "hands")}
+    cpu = process_tree_cpu() - c0
     extra["filter"] = {"protocol": asdict(protocol), "protocol_hash": protocol.digest(engine),
                        "simulator": simulator_name(engine), "dataset_mode": ds_mode,
-                       "push_order": list(PUSH_ORDER), "input": source, "selection": selection}
+                       "push_order": list(PUSH_ORDER), "input": source, "selection": selection,
+                       "cpu_seconds": round(cpu, 2), "tested": run.tested}
     write_grasps(result, dst, meta["hands"], extra=extra)
     finish(dst)
 
@@ -162,6 +170,11 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
          f"{ran_on}); setup {run.setup_seconds:.1f} s; total "
          f"{time.perf_counter() - t0:.1f} s; errors {run.counts['error']}, crashed "
          f"{run.counts['crashed']}")
+    n_stable = int(stable.sum())
+    echo(f"  throughput: {result.num_rows} grasps, {n_stable} stable "
+         f"({100 * n_stable / max(result.num_rows, 1):.1f} %), {cpu:.1f} CPU-s this run on this "
+         f"machine (workers included): {60 * n_stable / max(cpu, 1e-9):.1f} stable grasps per "
+         "CPU-minute of the test")
 
 
 @reports_errors

@@ -22,7 +22,7 @@ import typer
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.params import config_from_params, param, string_list
+from pipeline.core.params import config_from_params, grasp_files, param, string_list
 from pipeline.core.paths import relative_to_root
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
@@ -69,8 +69,7 @@ def train_model(
     out_d = user_path(out_dir, root) if out_dir is not None else param(params, "train.dir", Path,
                                                                        root=root)
     dst = out_d / MODEL_FILE
-    grasps_s = param(params, "train.grasps", str, root=root)
-    grasps = root / grasps_s if grasps_s else None
+    grasps = grasp_files(params, "train.grasps", root)
     split_s = param(params, "train.split_file", str, root=root)
     split = split_objects(open_objects_store(objects_store),
                           eval_objects=string_list(params, "train.eval_objects", root=root),

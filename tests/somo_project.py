@@ -34,7 +34,8 @@ def somo_params(**train) -> dict:
     p["embed"].update(partial_views=2, object_points=512, object_tokens=16, link_tokens=16,
                       object_subsets=2)
     p["filter"]["workers"] = 1
-    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None)
+    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None,
+                      grasps=["artifacts/filter/grasps.parquet"])
     p["train"]["config"].update(steps=12, batch_size=8, checkpoint_every=4, lr=1e-3)
     p["train"].update(train)
     p["sample"].update(n=2)

@@ -11,7 +11,8 @@ import pyarrow as pa
 import pytest
 
 from pipeline.core.errors import SchemaError
-from pipeline.evaluation.metrics import diversity, group_metrics
+from pipeline.evaluation.metrics import group_metrics
+from pipeline.grasps.diversity import diversity
 from pipeline.grasps.table import grasp_table
 
 # three joints: two revolute (the second a mimic of the first, not independent), one prismatic

@@ -139,3 +139,15 @@ def string_list(params: dict[str, Any], key: str, *, root: Path, allow_null: boo
                           path=root / PARAMS_FILE,
                           fix=f"write {key}: [name, ...]" + (" or null" if allow_null else ""))
     return v
+
+
+def grasp_files(params: dict[str, Any], key: str, root: Path) -> list[Path]:
+    """The grasps files at ``key``: one path, a list of paths, or "" / [] for none."""
+    node = param(params, key.rpartition(".")[0], dict, root=root) if "." in key else params
+    v = node.get(key.rpartition(".")[2], None)
+    if isinstance(v, str):
+        return [root / v] if v else []
+    if isinstance(v, list) and all(isinstance(x, str) and x for x in v):
+        return [root / x for x in v]
+    raise ParamsError(f"parameter {key!r} = {v!r} must be a grasps file or a list of them",
+                      path=root / PARAMS_FILE, fix=f'write {key}: [path, ...] or ""')

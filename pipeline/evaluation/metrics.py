@@ -30,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline.core.errors import SchemaError
+from pipeline.grasps.diversity import diversity
 from pipeline.grasps.table import q_matrix
 
 
@@ -75,19 +76,6 @@ def _required(table: pa.Table, name: str) -> np.ndarray:
         raise SchemaError(f"the grasps table has no {name!r} column",
                           fix="evaluate grasps that went through IK and the stability test")
     return np.asarray(table.column(name).to_numpy(zero_copy_only=False))
-
-
-def diversity(q: np.ndarray, joint_types: list[str], dof: list[int]) -> tuple[float, float]:
-    """q (n, J) successful grasps → (mean std of the independent revolute joints, rad; of the
-    prismatic ones, m). NaN with fewer than 2 grasps or no such joint."""
-    if len(q) < 2:
-        return float("nan"), float("nan")
-    std = q[:, dof].std(axis=0)
-    kinds = np.array([joint_types[j] for j in dof])
-    rev = std[kinds != "prismatic"]
-    pri = std[kinds == "prismatic"]
-    return (float(rev.mean()) if len(rev) else float("nan"),
-            float(pri.mean()) if len(pri) else float("nan"))
 
 
 def group_metrics(table: pa.Table, joint_types: list[str], dof: list[int],

@@ -192,3 +192,29 @@ def read_rejects(path: Path) -> pa.Table:
                           fix="point the command at a file written by `somo-data import`")
     validate_table(table, REJECTS_SCHEMA, path=path)
     return table
+
+
+def read_grasp_union(paths: list[Path], hands_store: Path | None = None
+                     ) -> tuple[pa.Table, dict[str, Any]]:
+    """Several grasps files as one table: their rows in file order, a grasp (``grasp_id``) met
+    again in a later file dropped; the columns every file has; ``hands`` metadata united
+    (SchemaError when two files disagree on a hand). Returns (table, metadata with
+    ``sources``: per file its path, rows and rows kept)."""
+    if not paths:
+        raise SchemaError("no grasps file to read", fix="name at least one file")
+    tables, hands, sources = [], {}, []
+    seen: set[str] = set()
+    for p in paths:
+        t, meta = read_grasps(p, hands_store)
+        for h, m in meta["hands"].items():
+            if hands.setdefault(h, m) != m:
+                raise SchemaError(f"hand {h!r} differs between the grasps files", path=p,
+                                  fix="filter every file against the same hands store")
+        ids = t.column("grasp_id").to_pylist()
+        keep = [i not in seen for i in ids]
+        seen.update(ids)
+        tables.append(t.filter(pa.array(keep)))
+        sources.append({"file": str(p), "rows": t.num_rows, "kept": int(sum(keep))})
+    common = [c for c in tables[0].column_names if all(c in t.column_names for t in tables)]
+    out = pa.concat_tables([t.select(common) for t in tables], promote_options="permissive")
+    return out, {"hands": hands, "sources": sources}

@@ -40,7 +40,7 @@ import torch
 from pipeline.core.errors import InputError, SchemaError
 from pipeline.geometry.rotations import pose_to_vec
 from pipeline.grasps.splits import ObjectSplit
-from pipeline.grasps.store import read_grasps
+from pipeline.grasps.store import read_grasp_union, read_grasps
 from pipeline.grasps.table import pose_matrices, q_matrix
 from pipeline.hands.kinematics import HandKinematics
 from pipeline.hands.prior_store import read_prior
@@ -200,13 +200,15 @@ def _gt_poses(kin: HandKinematics, table: pa.Table) -> tuple[np.ndarray, np.ndar
     return v[..., :3], v[..., 3:]
 
 
-def build_training_set(*, grasps: Path | None, hands_store: Path, embed_dir: Path,
+def build_training_set(*, grasps: Path | list[Path] | None, hands_store: Path, embed_dir: Path,
                        prior_dir: Path, split: ObjectSplit, annotation_free: list[str],
                        prior_hands: list[str] | None) -> TrainingSet:
     """Read the artifacts and assemble :class:`TrainingSet`.
 
     Args:
-        grasps: a filter output (its ``stable`` rows are the GT path) or None (prior only).
+        grasps: a filter output (its ``stable`` rows are the GT path), several (their union,
+            each grasp once: :func:`pipeline.grasps.store.read_grasp_union`) or None (prior
+            only).
         prior_hands: hands whose prior samples join the prior path (None: every hand of the
             hands store); annotation-free hands always do.
 
@@ -218,11 +220,13 @@ def build_training_set(*, grasps: Path | None, hands_store: Path, embed_dir: Pat
                                    + list(annotation_free)))
     gt_tables: dict[str, pa.Table] = {}
     sources: dict[str, str] = {}
-    if grasps is not None:
-        table, meta = read_grasps(grasps, hands_store)
+    files = [grasps] if isinstance(grasps, Path) else list(grasps or [])
+    if files:
+        table, _ = read_grasp_union(files, hands_store)
         if "stable" not in table.column_names:
+            bad = next(f for f in files if "stable" not in read_grasps(f)[0].column_names)
             raise InputError("has no `stable` column: the GT path reads a filter output",
-                             path=grasps, fix="run `somo-data filter` on it first")
+                             path=bad, fix="run `somo-data filter` on it first")
         sources["grasps"] = hashlib.sha256(
             "\0".join(table.column("grasp_id").to_pylist()).encode()).hexdigest()
         table = table.filter(table.column("stable"))
@@ -235,7 +239,7 @@ def build_training_set(*, grasps: Path | None, hands_store: Path, embed_dir: Pat
     names = sorted(set(gt_tables) | set(prior_set))
     if not names:
         raise InputError("no training example: no stable grasp of a supervised hand on a "
-                         "training object, and no prior hand", path=grasps,
+                         "training object, and no prior hand", path=files[0] if files else None,
                          fix="check train.eval_objects / train.annotation_free, or run the "
                              "filter on more grasps")
     hands: list[HandTokens] = []

@@ -240,14 +240,16 @@ def seed_grasps(table: pa.Table, path: Path) -> pa.Table:
     return table
 
 
-def seeds_by_pair(seeds: pa.Table) -> list[tuple[str, str, tuple[np.ndarray, np.ndarray]]]:
+def seeds_by_pair(seeds: pa.Table) -> list[tuple[str, str, tuple[np.ndarray, np.ndarray],
+                                                 list[str]]]:
     """Seed grasps grouped by sorted (hand, object): [(hand, object, (root_pose (S, 4, 4),
-    q (S, J))), ...]."""
+    q (S, J)), their S grasp ids), ...]."""
     hc = seeds.column("hand").to_numpy(zero_copy_only=False)
     oc = seeds.column("object").to_numpy(zero_copy_only=False)
     out = []
     for h, o in sorted(set(zip(hc.tolist(), oc.tolist()))):
         sub = seeds.filter(pc.and_(pc.equal(seeds.column("hand"), h),
                                    pc.equal(seeds.column("object"), o)))
-        out.append((h, o, (pose_matrices(sub), q_matrix(sub))))
+        out.append((h, o, (pose_matrices(sub), q_matrix(sub)),
+                    sub.column("grasp_id").to_pylist()))
     return out
