@@ -44,6 +44,7 @@ from pipeline.synthesis.energy import (
 from pipeline.synthesis.optimize import (
     SynthesisConfig,
     augment_from_seeds,
+    refine,
     stored_object_target,
     synthesize,
 )
@@ -353,3 +354,27 @@ def test_a_pair_result_survives_its_resume_part_exactly(tmp_path):
         a, b = getattr(res, d), getattr(back.result, d)
         assert a.keys() == b.keys()
         assert all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_refine_lowers_the_energy_keeps_limits_and_zero_steps_is_the_input(stores):
+    """Refinement (after a model's IK): started from the grasps as they are, each result is the
+    lowest-energy state met — never above its start — and within the joint limits; 0 steps
+    returns the input grasps bit for bit."""
+    sh, kin = _hand(stores, "gen_four_finger")
+    obj = _box(stores)
+    start = synthesize(kin, sh, obj, 8, dataclasses.replace(FAST, n_steps=15), seed=5)
+    root, q = start.root_pose, start.q
+    zero = refine(kin, sh, obj, root, q, 0, FAST, seed=1)
+    assert np.array_equal(zero.root_pose, root) and np.array_equal(zero.q, q)
+    assert zero.q.dtype == q.dtype and np.array_equal(zero.seed_index, np.arange(8))
+    res = refine(kin, sh, obj, root, q, 40, FAST, seed=1)
+    e0, e1 = zero.energy["total"], res.energy["total"]
+    assert np.all(e1 <= e0 + 1e-5) and np.mean(e1 < 0.9 * e0) >= 0.5
+    np.testing.assert_allclose(res.init_energy["total"], e0, rtol=1e-5)
+    lo, hi = kin.lower.numpy(), kin.upper.numpy()
+    assert np.all(res.q >= lo - 1e-6) and np.all(res.q <= hi + 1e-6)
+    # the same call twice → the same grasps
+    again = refine(kin, sh, obj, root, q, 40, FAST, seed=1)
+    assert np.array_equal(again.q, res.q) and np.array_equal(again.root_pose, res.root_pose)
+    with pytest.raises(InputError):
+        refine(kin, sh, obj, root, q, -1, FAST)

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -629,3 +629,50 @@ def augment_from_seeds(kin: HandKinematics, hand, obj, root_pose: np.ndarray, q:
         if progress is not None:
             progress(start + len(sel))
     return _result(kin, parts, idx.astype(np.int64))
+
+
+def refine(kin: HandKinematics, hand, obj, root_pose: np.ndarray, q: np.ndarray, steps: int,
+           config: SynthesisConfig = SynthesisConfig(), seed: int = 0,
+           device: str | torch.device | None = None) -> SynthesisResult:
+    """A short optimisation of given grasps under the synthesis energy, started from each as it
+    is: no perturbation, each contact slot at the candidate that already touches
+    (:func:`nearest_contacts`), ``steps`` steps of the cool from-seeds schedule
+    (``seed_temp_start``, ``seed_step_scale``). Used after a model's IK (``sample.refine``).
+
+    Args:
+        root_pose: (N, 4, 4) hand root frame, object frame, m; q: (N, J) canonical order.
+        steps: optimiser steps; 0 returns the input grasps unchanged, bit for bit (energies
+            evaluated at them).
+
+    Returns:
+        :class:`SynthesisResult` of N grasps (``seed_index`` = the input row), each the lowest-
+        energy state met — never above its start's energy; joint values within the limits.
+    """
+    root_in, q_in = np.asarray(root_pose), np.asarray(q)
+    root_pose = np.asarray(root_pose, dtype=np.float64)
+    q = np.asarray(q, dtype=np.float64)
+    N = len(q)
+    if root_pose.shape != (N, 4, 4) or q.ndim != 2 or q.shape[1] != kin.spec.n_joints or \
+            N == 0:
+        raise InputError(f"grasps must be root_pose (N, 4, 4) and q (N, {kin.spec.n_joints}) "
+                         f"with N >= 1, got {root_pose.shape} and {q.shape}",
+                         fix="pass grasps of this hand in its canonical joint order")
+    if steps < 0:
+        raise InputError(f"refine steps must be >= 0, got {steps}", fix="pass 0 (off) or more")
+    kin, geom, target = _prepare(kin, hand, obj, config, device)
+    gen = torch.Generator().manual_seed(int(seed))
+    dev = kin.device
+    parts = []
+    for start in range(0, N, config.batch_size):
+        sl = slice(start, start + config.batch_size)
+        rp = torch.as_tensor(root_pose[sl], dtype=torch.float32, device=dev)
+        qq = kin.apply_mimic(torch.as_tensor(q[sl], dtype=torch.float32, device=dev))
+        x0 = _state(rp, qq[:, kin.dof_index])
+        parts.append(optimise(kin, geom, target, x0, config, gen,
+                              contacts=nearest_contacts(kin, geom, target, x0, config),
+                              n_steps=steps, temp_start=config.seed_temp_start,
+                              step_scale=config.seed_step_scale))
+    res = _result(kin, parts, np.arange(N, dtype=np.int64))
+    if steps == 0:                      # the energies of the inputs, the inputs themselves
+        res = replace(res, root_pose=root_in.copy(), q=q_in.copy())
+    return res
