@@ -409,6 +409,7 @@ stages:
       - pipeline/shape
       - pipeline/somo
       - pipeline/store
+      - pipeline/synthesis
       - schemas
       - stages/common.py
       - stages/sample.py
@@ -418,6 +419,7 @@ stages:
       - objects.store
       - embed.dir
       - sample
+      - augment.synthesis
     outs:
       - artifacts/sample/grasps.parquet
 

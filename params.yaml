@@ -178,6 +178,8 @@ sample:                        # grasps from the model (pipeline/somo/sampler.py
     batch_size: 256
     threads: 0                 # CPU: batches denoised this many at a time, a thread each (0 = cores)
   ik: {}                       # pipeline/hands/ik.py IKConfig overrides (64 LM iterations, ...)
+  refine:                      # after IK, a short optimisation under augment's energy (beyond the paper)
+    steps: 0                   # 0 = off (the paper's pipeline)
 
 evaluate:                      # the paper's tables on the held-out objects (pipeline/evaluation/)
   dir: artifacts/evaluate      # pairs.parquet, grasps/<condition>.parquet, metrics.json, ...
@@ -186,6 +188,8 @@ evaluate:                      # the paper's tables on the held-out objects (pip
   partial_view: 0              # one-side partial clouds: the embed stage's view 0 (-1 = none)
   noprior_checkpoint: artifacts/train_noprior/model.safetensors   # the ablation ("" = none)
   synthesis: true              # the non-learned baseline: augment's optimiser on the same pairs
+  synthesis_steps: [25, 50, 100]   # ... also at these optimiser steps (the success-time curve)
+  refine_steps: [10, 25, 50]   # the main condition's grasps refined by these steps (beyond the paper)
   workers: 0                   # simulation / synthesis processes; 0 = every core
 
 report:                        # one self-contained HTML page (pipeline/report/)

@@ -158,12 +158,20 @@ SAMPLE_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
      "s per grasp of IK: the run's wall time, the hand's IK share spread over its grasps "
      "(sample + ik seconds, summed over a run's grasps, = its wall time)"),
 )
+REFINE_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
+    (pa.field("refine_steps", pa.int32(), nullable=False),
+     "optimiser steps of the refinement after IK (sample.refine.steps; the grasp is the "
+     "refined one, link_pose_pred and ik_* describe the model's grasp it started from)"),
+    (pa.field("refine_seconds", pa.float32(), nullable=False),
+     "s per grasp of refinement: the refinement's wall time, split among its (hand, object) "
+     "pairs by their worker time and within a pair equally"),
+)
 GROW_COLUMNS: tuple[tuple[pa.Field, str], ...] = (
     (pa.field("seed_grasp_id", pa.string(), nullable=False),
      "grasp_id of the stable grasp this one was grown from (grow / augment --from)"),
 )
 OPTIONAL_COLUMNS: tuple[tuple[pa.Field, str], ...] = FILTER_COLUMNS + ENERGY_COLUMNS + \
-    GROW_COLUMNS + SAMPLE_COLUMNS
+    GROW_COLUMNS + SAMPLE_COLUMNS + REFINE_COLUMNS
 _OPTIONAL = {f.name: f for f, _ in OPTIONAL_COLUMNS}
 FILTER_COLUMN_NAMES = tuple(f.name for f, _ in FILTER_COLUMNS)
 ENERGY_COLUMN_NAMES = tuple(f.name for f, _ in ENERGY_COLUMNS)

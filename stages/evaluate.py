@@ -79,7 +79,13 @@ def evaluate_model(
     import pyarrow.parquet as pq
     import torch
 
-    from pipeline.evaluation.run import EvalHand, conditions, evaluate, rows_table
+    from pipeline.evaluation.run import (
+        EvalHand,
+        conditions,
+        evaluate,
+        rows_table,
+        success_time_points,
+    )
     from pipeline.hands.ik import IKConfig
     from pipeline.hands.kinematics import HandKinematics
     from pipeline.objects.store import open_objects_store
@@ -159,9 +165,18 @@ def evaluate_model(
                                  "(somo-data train --prior-weight 0)")
         models["noprior"], schedules["noprior"] = np_model, DDPMSchedule(np_info.diffusion)
         noprior_hands = free
+    steps_lists = {}
+    for key in ("evaluate.refine_steps", "evaluate.synthesis_steps"):
+        v = param(params, key, list, root=root)
+        if not all(isinstance(k, int) and not isinstance(k, bool) and k >= 0 for k in v):
+            raise ParamsError(f"{key} = {v!r} must be a list of step counts >= 0",
+                              path=root / "params.yaml", fix=f"write {key}: [10, 25, 50]")
+        steps_lists[key] = v
     conds = conditions(main_guidance=sample_cfg.guidance, sweep=sweep,
                        partial_view=view if view >= 0 else None, noprior_hands=noprior_hands,
-                       synthesis=param(params, "evaluate.synthesis", bool, root=root))
+                       synthesis=param(params, "evaluate.synthesis", bool, root=root),
+                       refine_steps=steps_lists["evaluate.refine_steps"],
+                       synthesis_steps=steps_lists["evaluate.synthesis_steps"])
     assets = PhysicsAssets(hands_store, objects_store, param(params, "hands.dir", Path, root=root),
                            root, param(params, "filter.cache", Path, root=root),
                            param(params, "filter.hull_vertices", int, root=root))
@@ -187,7 +202,8 @@ def evaluate_model(
     metrics = {"checkpoint": relative_to_root(ckpt, root), "objects": object_ids, "n": n_,
                "seed": seed_, "annotation_free": free, "main_key": main,
                "main": _summary(rows, main),
-               "conditions": {c.key: _summary(rows, c.key) for c in conds}}
+               "conditions": {c.key: _summary(rows, c.key) for c in conds},
+               "success_time": success_time_points(rows, conds, synth_cfg.n_steps)}
     _write_json(out / "metrics.json", metrics)
     timings = {"device": "cpu", "torch_threads": torch.get_num_threads(),
                "cores": default_workers(), "workers": workers,

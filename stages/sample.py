@@ -100,8 +100,23 @@ def sample(hand: Annotated[list[str] | None, typer.Option(
     results = sample_grasps(inp.model, DDPMSchedule(info.diffusion), inp.tokens, kins, conditions,
                             pairs, n_, cfg, ik_cfg, gen)
     table = samples_table(results, cfg, view, source=f"somo:{relative_to_root(ckpt, root)}")
+    refine_steps = param(params, "sample.refine.steps", int, root=root)
+    if refine_steps < 0:
+        raise ParamsError(f"sample.refine.steps = {refine_steps} must be >= 0",
+                          path=root / "params.yaml", fix="0 (off) or a number of steps")
+    if refine_steps:
+        from pipeline.core.devices import default_workers
+        from pipeline.synthesis.optimize import SynthesisConfig
+        from pipeline.synthesis.refinement import refine_table
+        synth = config_from_params(SynthesisConfig, params, "augment.synthesis", root=root)
+        table, wall, _ = refine_table(table, refine_steps, hands_store=hands_store,
+                                      objects_store=objects_store, config=synth, seed=seed_,
+                                      workers=default_workers())
+        echo(f"  refined every grasp by {refine_steps} steps: {1e3 * wall.mean():.1f} ms per "
+             "grasp")
     info_meta = {"sample": {"checkpoint": relative_to_root(ckpt, root), "n": n_,
                             "config": cfg.to_dict(), "partial_view": view, "seed": seed_,
+                            "refine_steps": refine_steps,
                             "device": dev.type, "hands": hand_names, "objects": object_ids,
                             "annotation_free": [h for h in hand_names
                                                 if inp.annotation_free(h)]}}

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from pipeline.core.errors import InputError
 from pipeline.core.seeding import digest_seed
 from pipeline.evaluation.metrics import GroupMetrics, group_metrics
 from pipeline.grasps.table import grasp_table
@@ -35,8 +36,9 @@ from pipeline.somo.sampler import object_conditions, sample_grasps, samples_tabl
 from pipeline.somo.schedule import DDPMSchedule
 from pipeline.synthesis.optimize import SynthesisConfig
 from pipeline.synthesis.pairs import PairTask, pair_seed, run_pairs
+from pipeline.synthesis.refinement import refine_table
 
-SYNTHESIS, MODEL = "synthesis", "model"
+SYNTHESIS, MODEL, REFINE = "synthesis", "model", "refine"
 
 
 @dataclass(frozen=True)
@@ -51,30 +53,41 @@ class Condition:
     guidance: float
     partial_view: int = -1
     hands: tuple[str, ...] | None = None
+    steps: int = 0
 
     @property
     def key(self) -> str:
         """A unique, file-name-safe id: ``full-s1.25`` (the main model on full clouds at
-        s = 1.25), ``partial0-s1.25``, ``noprior-s1.25``, ``synthesis``."""
+        s = 1.25), ``partial0-s1.25``, ``noprior-s1.25``, ``refine25-s1.25`` (the main
+        condition's grasps refined by 25 steps), ``synthesis`` (augment's configuration),
+        ``synthesis-50`` (at 50 optimiser steps)."""
         if self.model == "":
-            return self.name
+            return self.name if not self.steps else f"{self.name}-{self.steps}"
         view = "full" if self.partial_view < 0 else f"partial{self.partial_view}"
         if self.model != "main":
             view = self.model
+        if self.name == REFINE:
+            view = f"refine{self.steps}"
         return f"{view}-s{self.guidance:g}"
 
 
 def conditions(*, main_guidance: float, sweep: list[float], partial_view: int | None,
-               noprior_hands: list[str] | None, synthesis: bool) -> list[Condition]:
-    """The conditions of one evaluation, main first."""
+               noprior_hands: list[str] | None, synthesis: bool,
+               refine_steps: list[int] = (), synthesis_steps: list[int] = ()
+               ) -> list[Condition]:
+    """The conditions of one evaluation, main first: the guidance sweep, the partial view, the
+    no-prior ablation, the main condition's grasps refined by each of ``refine_steps``, the
+    synthesis baseline (augment's configuration) and at each of ``synthesis_steps``."""
     out = [Condition("full", "main", main_guidance)]
     out += [Condition("guidance", "main", s) for s in sweep if s != main_guidance]
     if partial_view is not None and partial_view >= 0:
         out.append(Condition("partial", "main", main_guidance, partial_view))
     if noprior_hands:
         out.append(Condition("no-prior", "noprior", main_guidance, -1, tuple(noprior_hands)))
+    out += [Condition(REFINE, "main", main_guidance, steps=k) for k in refine_steps if k > 0]
     if synthesis:
         out.append(Condition(SYNTHESIS, "", 0.0))
+        out += [Condition(SYNTHESIS, "", 0.0, steps=k) for k in synthesis_steps if k > 0]
     return out
 
 
@@ -231,19 +244,32 @@ def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule]
     grasps: dict[str, pa.Table] = {}
     seconds: dict[str, float] = {}
     objects = [s.object_id for s in sets]
+    proposals: tuple[pa.Table, GrasperTime] | None = None     # the main condition's, unfiltered
     for cond in conds:
         t0 = time.perf_counter()
         chosen = [h for h in hands if cond.hands is None or h.name in cond.hands]
         if not chosen:
             continue
         if cond.model == "":
+            cfg = synthesis if not cond.steps else replace(synthesis, n_steps=cond.steps)
             table, times = synthesis_grasps(chosen, objects, n,
                                             hands_store=assets.hands_store,
                                             objects_store=assets.objects_store,
+                                            config=cfg, seed=seed, workers=workers)
+        elif cond.name == REFINE:
+            if proposals is None:
+                raise InputError("a refine condition needs the main condition first",
+                                 fix="list the main condition before the refine conditions")
+            base, base_t = proposals
+            table, wall, cpu = refine_table(base, cond.steps, hands_store=assets.hands_store,
+                                            objects_store=assets.objects_store,
                                             config=synthesis, seed=seed, workers=workers)
+            times = GrasperTime(base_t.wall + wall, base_t.cpu + cpu)
         else:
             table, times = model_grasps(models[cond.model], schedules[cond.model], chosen, sets,
                                         cond, n, sample, ik, seed)
+            if cond is conds[0]:
+                proposals = (table, times)
         filtered = simulate_grasps(table, assets, protocol,
                                    out_path=work_dir / f"{cond.key}.parquet", workers=workers,
                                    simulator=simulator)
@@ -251,8 +277,42 @@ def evaluate(models: dict[str, SomoDenoiser], schedules: dict[str, DDPMSchedule]
         if cond.model == "":                  # synthesis has no IK: every grasp is its own q
             filtered = filtered.append_column("ik_converged",
                                               pa.array(np.ones(filtered.num_rows, bool)))
+        elif cond.name == REFINE:              # the refinement moved the IK'd grasp: it is
+            i = filtered.column_names.index("ik_converged")   # judged by the test alone
+            filtered = filtered.set_column(i, filtered.schema.field(i),
+                                           pa.array(np.ones(filtered.num_rows, bool)))
         rows += rows_of(filtered, chosen, cond, times)
         seconds[cond.key] = time.perf_counter() - t0
         if on_condition is not None:
             on_condition(cond, seconds[cond.key])
     return rows, grasps, seconds
+
+
+def success_time_points(rows: list[Row], conds: list[Condition], synthesis_steps: int
+                        ) -> list[dict]:
+    """The success–time curve of every generator on the same held-out pairs: per condition of
+    the model on full clouds at the main guidance (refined by k steps or not) and of the
+    synthesis baseline (at k optimiser steps), the mean over hands of Suc. % and of Eff.
+    (wall-clock seconds per grasp) and of CPU-s per grasp. ``synthesis_steps``: the steps of
+    the ``synthesis`` condition (augment's configuration)."""
+    main = conds[0]
+    out = []
+    for c in conds:
+        if c.model == "":
+            generator, steps = SYNTHESIS, c.steps or synthesis_steps
+        elif c is main:
+            generator, steps = MODEL, 0
+        elif c.name == REFINE:
+            generator, steps = "model+refine", c.steps
+        else:
+            continue
+        per = [r.metrics for r in rows if r.key == c.key and r.object_id == "all"]
+        if not per:
+            continue
+        out.append({"generator": generator, "steps": int(steps), "key": c.key,
+                    "success_rate": float(np.mean([m.success_rate for m in per])),
+                    "seconds_per_grasp": float(np.mean([m.seconds_per_grasp for m in per])),
+                    "cpu_seconds_per_grasp": float(np.mean([m.cpu_seconds_per_grasp
+                                                            for m in per])),
+                    "hands": len(per)})
+    return out

@@ -40,6 +40,7 @@ from pipeline.synthesis.optimize import (
     SynthesisConfig,
     SynthesisResult,
     augment_from_seeds,
+    refine,
     synthesize,
 )
 from schemas.grasps import ENERGY_COLUMN_NAMES
@@ -65,6 +66,7 @@ class PairTask:
     seed: int
     device: str
     seeds: Any = None
+    refine_steps: int | None = None    # with seeds: refine them (pipeline.synthesis.optimize.refine)
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,9 @@ def _synthesise_pair(task: PairTask) -> PairResult:
     t, c = time.perf_counter(), time.thread_time()
     if task.seeds is None:
         res = synthesize(kin, sh, obj, task.n, task.config, seed=task.seed, device=task.device)
+    elif task.refine_steps is not None:
+        res = refine(kin, sh, obj, task.seeds[0], task.seeds[1], task.refine_steps,
+                     task.config, seed=task.seed, device=task.device)
     else:
         res = augment_from_seeds(kin, sh, obj, task.seeds[0], task.seeds[1], task.n,
                                  task.config, seed=task.seed, device=task.device)
@@ -114,7 +119,8 @@ def pairs_key(tasks: list[PairTask]) -> str:
     h = hashlib.sha256()
     for t in tasks:
         h.update(json.dumps([t.hands_store, t.hand, t.object_id, t.n, asdict(t.config), t.seed,
-                             t.device], sort_keys=True, default=str).encode())
+                             t.device] + ([t.refine_steps] if t.refine_steps is not None else []),
+                            sort_keys=True, default=str).encode())
         if t.seeds is not None:
             for a in t.seeds:
                 h.update(np.ascontiguousarray(a).tobytes())
