@@ -62,6 +62,8 @@ COMMANDS: dict[str, Entry] = {
                  "Leave-one-out success per hand, from DVC experiments."),
     "report": Entry("stages.report", "report",
                     "The report stage: the evaluation as one HTML page."),
+    "view": Entry("stages.view", "view",
+                  "An interactive 3D viewer of a grasps file or a hand's prior."),
 }
 
 
