@@ -122,6 +122,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
         loss_curves,
         render_grid,
         success_per_hand,
+        success_time_curve,
     )
     from pipeline.report.page import ReportInputs, build_page
     from pipeline.somo.checkpoint import read_model_info
@@ -159,6 +160,8 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                             and r["condition"] in ("full", "guidance")), np.nan)
                       for s in sweep] for h in hands}
         plots["guidance sweep"] = guidance_curve(sweep, curves, dict(zip(hands, free)))
+    if len(metrics.get("success_time", [])) > 1:
+        plots["success against time"] = success_time_curve(metrics["success_time"])
     train_dir = param(params, "train.dir", Path, root=root)
     curves = {}
     for label, d in (("SOMO", train_dir), ("no prior", root / "artifacts" / "train_noprior")):

@@ -40,7 +40,8 @@ def somo_params(**train) -> dict:
     p["train"].update(train)
     p["sample"].update(n=2)
     p["sample"]["config"].update(steps=8, batch_size=64)
-    p["evaluate"].update(n=2, guidance=[1.25, 2.0], workers=1)
+    p["evaluate"].update(n=2, guidance=[1.25, 2.0], workers=1, refine_steps=[5],
+                         synthesis_steps=[10])
     p["augment"]["synthesis"] = {"n_steps": 40, "batch_size": 16}
     return p
 

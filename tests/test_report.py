@@ -47,10 +47,28 @@ def test_evaluate_writes_the_paper_tables_deterministically(evaluated):
     assert metrics["main_key"] == "full-s1.25"
     main = {r["hand"]: r for r in rows if r["key"] == "full-s1.25" and r["object"] == "all"}
     assert metrics["main"][JAW]["success_rate"] == main[JAW]["success_rate"]
-    # same checkpoint + seed → same metrics file
-    first = (ev / "metrics.json").read_bytes()
+    # the success-time curve: the model, the model refined, synthesis at each step count
+    curve = metrics["success_time"]
+    assert {(p["generator"], p["steps"]) for p in curve} == {
+        ("model", 0), ("model+refine", 5), ("synthesis", 40), ("synthesis", 10)}
+    assert all(p["seconds_per_grasp"] > 0 and p["hands"] >= 1 for p in curve)
+    refined = pq.read_table(ev / "grasps" / "refine5-s1.25.parquet")
+    proposed = pq.read_table(ev / "grasps" / "full-s1.25.parquet")
+    assert refined.num_rows == proposed.num_rows
+    assert set(refined.column("refine_steps").to_pylist()) == {5}
+    assert refined.column("link_pose_pred").to_pylist() == \
+        proposed.column("link_pose_pred").to_pylist()          # the same proposals, refined
+    by = {p["key"]: p for p in curve}
+    assert by["refine5-s1.25"]["seconds_per_grasp"] > by["full-s1.25"]["seconds_per_grasp"]
+    # same checkpoint + seed → same metrics file (but for the measured seconds)
+    def no_seconds(path: Path) -> dict:
+        m = json.loads(path.read_text())
+        for p in m["success_time"]:
+            p.pop("seconds_per_grasp"), p.pop("cpu_seconds_per_grasp")
+        return m
     assert_ok(in_project(evaluated, "evaluate", "--out-dir", "artifacts/evaluate_again"))
-    assert (evaluated / "artifacts" / "evaluate_again" / "metrics.json").read_bytes() == first
+    assert no_seconds(evaluated / "artifacts" / "evaluate_again" / "metrics.json") == \
+        no_seconds(ev / "metrics.json")
     assert (ev / "success.csv").read_text().startswith("hand,success_rate")
     # evaluation on a training object is the mistake this guards
     line = assert_one_error(in_project(evaluated, "evaluate", "--object", "somo+box_4cm"),

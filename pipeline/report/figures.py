@@ -73,6 +73,38 @@ def guidance_curve(scales: list[float], per_hand: dict[str, list[float]],
     return _png(fig)
 
 
+def success_time_curve(points: list[dict]) -> bytes:
+    """Success % (mean over hands) against wall-clock seconds per grasp (log x), one line per
+    generator (``points``: metrics.json's ``success_time``), each point labelled by its steps."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.6, 3.4))
+    styles = {"synthesis": (ORANGE, "s"), "model": (GREY, "o"), "model+refine": (GREEN, "o")}
+    by: dict[str, list[dict]] = {}
+    for p in points:
+        by.setdefault(p["generator"], []).append(p)
+    model = by.get("model", [])
+    if model and "model+refine" in by:         # the refinement curve starts at the model alone
+        by["model+refine"] = model + by["model+refine"]
+    for gen, pts in by.items():
+        if gen == "model" and "model+refine" in by:
+            continue
+        pts = sorted(pts, key=lambda p: p["seconds_per_grasp"])
+        color, marker = styles.get(gen, (BLUE, "^"))
+        ax.plot([p["seconds_per_grasp"] for p in pts], [p["success_rate"] for p in pts],
+                marker=marker, color=color, label=gen)
+        for p in pts:
+            ax.annotate(str(p["steps"]), (p["seconds_per_grasp"], p["success_rate"]),
+                        textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds per grasp (wall clock, the evaluation's cores)")
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(frameon=False, fontsize=8)
+    ax.set_title("Success against time per grasp (labels: optimiser steps)", fontsize=10)
+    ax.spines[["top", "right"]].set_visible(False)
+    return _png(fig)
+
+
 def loss_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
     """Training losses: name → (step (n,), loss (n,)), smoothed over 50 steps."""
     plt = _plt()
