@@ -328,14 +328,17 @@ def _joint(el, path) -> Joint:
         axis = np.array(_floats(ax.get("xyz"), 3, what="axis xyz", path=path, line=ax.sourceline,
                                 default=(1.0, 0.0, 0.0)))
     if jtype != "fixed":
-        # scaled by its largest component first: the norm of (1e200, 1e200, 0) overflows to
-        # inf, and axis / inf would load as a zero (or NaN) axis without a word
-        big = float(np.abs(axis).max())
-        if big < 1e-9:
+        norm = float(np.linalg.norm(axis))
+        if not math.isfinite(norm):
+            # the norm of (1e200, 1e200, 0) overflows to inf, and axis / inf would load as a
+            # zero (or NaN) axis without a word: scale by the largest component first (only
+            # then, so that every other axis normalises to the same bits as before)
+            axis = axis / float(np.abs(axis).max())
+            norm = float(np.linalg.norm(axis))
+        if norm < 1e-9:
             raise URDFError(f"joint {name!r} has a zero axis", path=path, line=line,
                             fix="give a non-zero <axis xyz=…/>")
-        axis = axis / big
-        axis = axis / float(np.linalg.norm(axis))
+        axis = axis / norm
     lower, upper, effort, velocity = 0.0, 0.0, 0.0, 0.0
     lim = el.find("limit")
     if lim is not None:
