@@ -178,7 +178,6 @@ stages:
       - schemas
       - stages/augment.py
       - stages/common.py
-      - stages/grow.py
     params:
       - seed
       - hands.store

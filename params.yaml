@@ -85,7 +85,7 @@ filter:
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)
     max_penetration: 0.005     # m, a grasp starting deeper inside the object is never stable (D(R,O)'s depth check: 5 mm)
 
-grow:                          # MultiDex-style growth (stages/grow.py): stable grasps → perturbed, re-optimised copies
+grow:                          # MultiDex-style growth (stages/augment.py grow): stable grasps → perturbed, re-optimised copies
   seeds: artifacts/filter/grasps.parquet   # its stable rows are the seeds
   copies: 4                    # copies per seed (augment.synthesis.seed_* set the perturbation and schedule)
   out: artifacts/grow/grasps.parquet       # tested by the filter-grow stage → artifacts/filter_grow/grasps.parquet

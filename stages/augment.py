@@ -14,6 +14,13 @@ Finished pairs are kept as parts beside the output (``.<out name>.parts/``): a k
 rerun, resumes them and writes the same file as an uninterrupted run. The pairs run in local
 worker processes or as Ray tasks (``augment.executor``, ``--executor``; the same output).
 The DVC pipeline runs the output through ``filter``; the dataset is the stable subset.
+
+``somo-data grow`` (the ``grow`` DVC stage) is the growth from seeds with the pipeline's own
+seeds: every stable grasp of the filter output (``grow.seeds``) perturbed ``grow.copies`` times
+and re-optimised on a shorter, cooler schedule (``augment.synthesis.seed_*``) into ``grow.out``
+— MultiDex-style growth; the ``filter-grow`` stage tests those grasps and ``train`` reads the
+union of both filter outputs. Seeds near a stable grasp land near one far more often than
+from-scratch starts do: once the first stable grasps exist, the cheapest way to more.
 """
 
 from __future__ import annotations
@@ -189,3 +196,28 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
          f"included; the pairs' own {pair_cpu:.1f}): {pair_cpu / max(n, 1):.3f} CPU-s per grasp, "
          f"{60 * n / max(pair_cpu, 1e-9):.0f} grasps per CPU-minute; "
          f"{time.perf_counter() - t0:.1f} s wall")
+
+
+@reports_errors
+def grow(seeds: Annotated[Path | None, typer.Option(
+             help="a filter output whose stable rows are the seeds [params: grow.seeds]")] = None,
+         copies: Annotated[int | None, typer.Option(
+             help="perturbed, re-optimised copies per seed [params: grow.copies]")] = None,
+         out: Annotated[Path | None, typer.Option(
+             help="output grasps Parquet [params: grow.out]")] = None,
+         workers: Annotated[int | None, typer.Option(
+             help="processes, one (hand, object) pair each at a time "
+                  "[params: augment.workers; 0 = every core]")] = None,
+         executor: Annotated[str | None, typer.Option(
+             help=f"where the pairs run: {' | '.join(EXECUTORS)} (Ray tasks: {INSTALL_FIX}) "
+                  "[params: augment.executor]")] = None,
+         address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
+         ) -> None:
+    """The grow stage (DVC): perturbed, re-optimised copies of every stable grasp."""
+    root, params = context()
+    src = user_path(seeds, root) if seeds is not None else param(params, "grow.seeds", Path,
+                                                                 root=root)
+    dst = user_path(out, root) if out is not None else param(params, "grow.out", Path, root=root)
+    m = option_or_param(copies, params, "grow.copies", int, root=root)
+    augment(hand=None, object_id=None, per_object=None, from_file=src, copies=m, out=dst,
+            seed=None, workers=workers, device=None, executor=executor, address=address)

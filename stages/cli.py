@@ -44,7 +44,7 @@ COMMANDS: dict[str, Entry] = {
                     "The filter stage: every grasp through the stability test."),
     "filter-compare": Entry("stages.filter", "compare_filters",
                             "How two filter outputs of the same grasps agree."),
-    "grow": Entry("stages.grow", "grow",
+    "grow": Entry("stages.augment", "grow",
                   "The grow stage: re-optimised copies of every stable grasp."),
     "card": Entry("stages.card", "card",
                   "The card stage: the dataset card of the filtered dataset."),
