@@ -41,6 +41,7 @@ nav:
       - Shape encoder and embeddings: encoder.md
       - The SOMO model: model.md
       - Inverse kinematics: ik.md
+      - Hand-design study: design.md
   - Results:
       - Evaluation and report: evaluation.md
       - Results: results.md

@@ -64,6 +64,8 @@ COMMANDS: dict[str, Entry] = {
                     "The report stage: the evaluation as one HTML page."),
     "view": Entry("stages.view", "view",
                   "An interactive 3D viewer of a grasps file or a hand's prior."),
+    "design": Entry("stages.design", "design",
+                    "A hand-design study: variants, prior-only fine-tuning, a table."),
 }
 
 
