@@ -475,6 +475,7 @@ stages:
   report:
     cmd: somo-data report
     deps:
+      - artifacts/filter/card.json
       - artifacts/evaluate
       - artifacts/train
       - artifacts/train_noprior
@@ -495,6 +496,7 @@ stages:
       - stages/common.py
       - stages/report.py
     params:
+      - card.out
       - hands.store
       - hands.dir
       - objects.store

@@ -25,7 +25,13 @@ import typer
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import default_workers, pick_device
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.params import config_from_params, option_or_param, param, string_list
+from pipeline.core.params import (
+    config_from_params,
+    grasp_files,
+    option_or_param,
+    param,
+    string_list,
+)
 from pipeline.core.paths import relative_to_root
 from stages.common import context, echo, reports_errors, user_path
 
@@ -173,14 +179,14 @@ def design(
     prior_hands = string_list(params, "train.prior_hands", root=root, allow_null=True)
     if prior_hands is not None:
         prior_hands = list(dict.fromkeys(prior_hands + list(study)))
-    grasps_s = param(params, "train.grasps", str, root=root)
+    grasps = grasp_files(params, "train.grasps", root)
     split_s = param(params, "train.split_file", str, root=root)
     split = split_objects(open_objects_store(objects_store),
                           eval_objects=string_list(params, "train.eval_objects", root=root),
                           split_file=root / split_s if split_s else None)
     cfg = config_from_params(TrainConfig, params, "train.config", root=root,
                              overrides={"seed": seed, "steps": steps_})
-    tuned = fine_tune(init, grasps=root / grasps_s if grasps_s else None,
+    tuned = fine_tune(init, grasps=grasps,
                       hands_store=paths.hands_store, embed_dir=paths.embed_dir,
                       prior_dir=paths.prior_dir, split=split, annotation_free=free,
                       prior_hands=prior_hands, cfg=cfg, out_dir=paths.train_dir,

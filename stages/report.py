@@ -121,6 +121,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
     import pyarrow.parquet as pq
 
     from pipeline.report.figures import (
+        card_histograms,
         guidance_curve,
         loss_curves,
         render_grid,
@@ -165,6 +166,10 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                             and r["condition"] in ("full", "guidance")), np.nan)
                       for s in sweep] for h in hands}
         plots["guidance sweep"] = guidance_curve(sweep, curves, dict(zip(hands, free)))
+    card_path = param(params, "card.out", Path, root=root)
+    card = json.loads(card_path.read_text()) if card_path.is_file() else None
+    if card:
+        plots["dataset: penetration and displacement"] = card_histograms(card)
     if len(metrics.get("success_time", [])) > 1:
         plots["success against time"] = success_time_curve(metrics["success_time"])
     train_dir = param(params, "train.dir", Path, root=root)
@@ -208,7 +213,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
         loo_note="Not run here: train one model per withheld hand — dvc exp run --queue -S "
                  "'train.annotation_free=[HAND]' for each hand, dvc queue start, then "
                  "dvc exp show --json > FILE; somo-data loo FILE (README: Leave-one-out).",
-        design=design_rows, design_note=design_note))
+        design=design_rows, design_note=design_note, card=card))
     with atomic_path(dst) as tmp:
         tmp.write_text(page, encoding="utf-8")
     grid = dst.with_name(GRID_NAME)

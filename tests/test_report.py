@@ -82,9 +82,16 @@ ALL_LOADED = ("(function () {{ var s = document.body && document.body.getAttribu
 
 @pytest.mark.skipif(CHROMIUM is None, reason=SKIP_REASON)
 def test_report_opens_in_a_real_browser(evaluated, tmp_path):
+    assert_ok(in_project(evaluated, "card", "--input", "artifacts/filter/grasps.parquet"))
     text = assert_ok(in_project(evaluated, "report"))
     page = evaluated / "artifacts" / "report" / "index.html"
     html_text = page.read_text()
+    # the dataset card: its per-hand row, with the filter output's counts
+    filt = pq.read_table(evaluated / "artifacts" / "filter" / "grasps.parquet")
+    n_stable = filt.column("stable").to_pylist().count(True)
+    card_row = re.search(r"<tr><td>" + JAW + r"</td><td>(\d+)</td><td>(\d+)</td>", html_text)
+    assert "<h2>Dataset</h2>" in html_text and card_row
+    assert (int(card_row.group(1)), int(card_row.group(2))) == (filt.num_rows, n_stable)
     # self-contained: nothing is fetched from elsewhere (data URIs and inline scripts only)
     assert not re.search(r"""(src|href)=["']?(https?:|//)""", html_text)
     assert "<model-viewer" in html_text and "3D scenes" in text

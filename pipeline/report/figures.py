@@ -105,6 +105,28 @@ def success_time_curve(points: list[dict]) -> bytes:
     return _png(fig)
 
 
+def card_histograms(card: dict) -> bytes:
+    """The dataset card's penetration and displacement distributions, stable and not."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(7.6, 3.0))
+    for ax, key, title in ((axes[0], "penetration", "input penetration (mm)"),
+                           (axes[1], "displacement", "test displacement (mm)")):
+        h = card[key]
+        edges = h["edges_mm"]
+        labels = [f"{a:g}–{b:g}" if b is not None else f">{a:g}" for a, b in
+                  zip(edges[:-1], edges[1:])]
+        x = np.arange(len(labels))
+        ax.bar(x - 0.2, h["stable"], 0.4, color=GREEN, label="stable")
+        ax.bar(x + 0.2, h["not_stable"], 0.4, color=GREY, label="not stable")
+        ax.set_xticks(x, labels, rotation=45, fontsize=7)
+        ax.set_title(title, fontsize=9)
+        ax.spines[["top", "right"]].set_visible(False)
+    axes[0].set_ylabel("grasps")
+    axes[0].legend(frameon=False, fontsize=7)
+    fig.tight_layout()
+    return _png(fig)
+
+
 def loss_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
     """Training losses: name → (step (n,), loss (n,)), smoothed over 50 steps."""
     plt = _plt()

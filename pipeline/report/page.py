@@ -62,6 +62,7 @@ class ReportInputs:
     renders: list[Render] = field(default_factory=list)
     loo: list[dict] | None = None
     loo_note: str = ""
+    card: dict | None = None              # the dataset card (pipeline/grasps/card.py)
     design: list[dict] | None = None      # the design study's table rows (schemas/design.py)
     design_note: str = ""
 
@@ -170,6 +171,25 @@ def loo_table(loo: list[dict]) -> str:
                   "Leave-one-out: each hand trained without its grasps (SOMO Fig. 4)")
 
 
+def card_table(card: dict) -> str:
+    """The dataset card per hand: tested, stable, yield, Div., and the growth's share."""
+    body = []
+    for h, v in card["hands"].items():
+        s, g = v["synthesised"], v["grown"]
+        body.append([html.escape(h), str(v["grasps"]), str(v["stable"]), _fmt(v["yield_pct"]),
+                     _fmt(v["diversity_rad"], 3), f"{s['stable']} / {s['grasps']}",
+                     _fmt(s["yield_pct"]), f"{g['stable']} / {g['grasps']}",
+                     _fmt(g["yield_pct"]), str(len(v["objects"]))])
+    cpu = card.get("stable_per_cpu_minute")
+    note = (f"{card['grasps']} grasps tested, {card['stable']} stable ({_fmt(card['yield_pct'])} "
+            f"%), {html.escape(str(card.get('simulator')))}, protocol "
+            f"{html.escape(str(card.get('protocol_hash')))}"
+            + (f"; {cpu} stable grasps per CPU-minute of synthesis + test" if cpu else ""))
+    return _table(["hand", "tested", "stable", "yield %", "Div. rad", "synthesised stable",
+                   "yield %", "grown stable", "yield %", "objects"], body,
+                  "Dataset card (artifacts/filter/card.json): " + note)
+
+
 def design_table(rows: list[dict]) -> str:
     """SOMO Table I: the base hand and its variants, each trained through the prior path only,
     on the held-out objects."""
@@ -245,6 +265,8 @@ def build_page(inputs: ReportInputs) -> str:
     parts = [f"<h1>{html.escape(inputs.title)}</h1>", f'<p class="scale">{scale}</p>',
              "<h2>Results</h2>", main_table(inputs.rows, inputs.main),
              sweep_table(inputs.rows), partial_table(inputs.rows, inputs.main)]
+    if inputs.card:
+        parts.append("<h2>Dataset</h2>" + card_table(inputs.card))
     parts.append("<h2>Leave-one-out</h2>")
     parts.append(loo_table(inputs.loo) if inputs.loo else
                  f'<p class="notes">{html.escape(inputs.loo_note)}</p>')
