@@ -87,7 +87,10 @@ filter:
 
 grow:                          # MultiDex-style growth (stages/augment.py grow): stable grasps → perturbed, re-optimised copies
   seeds: artifacts/filter/grasps.parquet   # its stable rows are the seeds
-  copies: 4                    # copies per seed (augment.synthesis.seed_* set the perturbation and schedule)
+  copies: 2                    # copies per seed at least (augment.synthesis.seed_* set the perturbation and schedule)
+  target_per_hand: 300         # a hand with fewer stable seeds gets more copies: ceil((target - seeds) / (seeds * expected_yield)) ...
+  expected_yield: 0.5          # ... the share of grown grasps assumed stable ...
+  max_copies: 16               # ... at most this many per seed (0 target: every hand `copies`)
   out: artifacts/grow/grasps.parquet       # tested by the filter-grow stage → artifacts/filter_grow/grasps.parquet
 
 card:                          # the dataset card (stages/card.py)

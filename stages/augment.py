@@ -75,6 +75,17 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
             address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
             ) -> None:
     """The augment stage (DVC): synthesise grasps (or grow a seed set) by energy optimisation."""
+    run_augment(hand=hand, object_id=object_id, per_object=per_object, from_file=from_file,
+                copies=copies, out=out, seed=seed, workers=workers, device=device,
+                executor=executor, address=address)
+
+
+def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_object: int | None,
+                from_file: Path | None, copies: int | None, out: Path | None, seed: int | None,
+                workers: int | None, device: str | None, executor: str | None,
+                address: str | None, copies_by_hand: dict[str, int] | None = None) -> None:
+    """The augment command's work (also the grow command's): ``copies_by_hand`` gives a hand's
+    seeds their own number of copies (from seeds only; others get ``copies``)."""
     import numpy as np
     import pyarrow as pa
     from tqdm import tqdm
@@ -137,7 +148,8 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         jobs = [(h, o, None) for h in hand or hand_names for o in object_id or object_names]
         fmt, label = "synth", f"{n_per} per (hand, object)"
 
-    total = sum(n_per * (len(j[2][1]) if j[2] is not None else 1) for j in jobs)
+    total = sum((copies_by_hand or {}).get(j[0], n_per) * len(j[2][1]) if j[2] is not None
+                else n_per for j in jobs)
     on_ray = " (Ray tasks)" if where_executor == "ray" else ""
     echo(f"augment: {len(jobs)} (hand, object) pairs, {label}, {total} grasps on {dev}{on_ray}")
     bar = tqdm(total=total, unit="grasp", desc="augment", disable=not stderr_is_tty(),
@@ -150,7 +162,11 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         bar.set_postfix_str(f"{r.hand} × {r.object_id}: "
                             f"{len(r.result.q) / max(r.seconds, 1e-9):.1f} grasps/s")
 
-    tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_per, cfg,
+    def n_of(h: str) -> int:
+        return (copies_by_hand or {}).get(h, n_per) if seeds_arr_mode else n_per
+
+    seeds_arr_mode = from_file is not None
+    tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_of(h), cfg,
                       pair_seed(seed_, h, o), str(dev), seeds_arr) for h, o, seeds_arr in jobs]
     n_workers = 1 if dev.type == "cuda" else min(n_workers, len(tasks))
     parts = ResumeFolder(parts_folder(dst), pairs_key(tasks),
@@ -213,11 +229,40 @@ def grow(seeds: Annotated[Path | None, typer.Option(
                   "[params: augment.executor]")] = None,
          address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
          ) -> None:
-    """The grow stage (DVC): perturbed, re-optimised copies of every stable grasp."""
+    """The grow stage (DVC): perturbed, re-optimised copies of every stable grasp.
+
+    With ``grow.target_per_hand`` > 0 a hand with few stable seeds gets more copies of each:
+    ``ceil((target − seeds) / (seeds · grow.expected_yield))``, between ``grow.copies`` and
+    ``grow.max_copies`` — the budget goes where the stable grasps are missing.
+    """
+    import math
+
+    from pipeline.grasps.store import read_grasps
+    from pipeline.synthesis.pairs import seed_grasps
+
     root, params = context()
     src = user_path(seeds, root) if seeds is not None else param(params, "grow.seeds", Path,
                                                                  root=root)
     dst = user_path(out, root) if out is not None else param(params, "grow.out", Path, root=root)
     m = option_or_param(copies, params, "grow.copies", int, root=root)
-    augment(hand=None, object_id=None, per_object=None, from_file=src, copies=m, out=dst,
-            seed=None, workers=workers, device=None, executor=executor, address=address)
+    target = param(params, "grow.target_per_hand", int, root=root)
+    top = param(params, "grow.max_copies", int, root=root)
+    expected = param(params, "grow.expected_yield", float, root=root)
+    if m < 1 or top < m or target < 0 or not 0 < expected <= 1:
+        raise ParamsError(f"grow: copies {m}, max_copies {top}, target_per_hand {target}, "
+                          f"expected_yield {expected}", path=root / "params.yaml",
+                          fix="1 <= copies <= max_copies, target_per_hand >= 0, "
+                              "0 < expected_yield <= 1")
+    per_hand = None
+    if target and copies is None:
+        hands = seed_grasps(read_grasps(src)[0], src).column("hand").to_pylist()
+        per_hand = {}
+        for h in sorted(set(hands)):
+            k = hands.count(h)
+            need = math.ceil(max(target - k, 0) / (k * expected))
+            per_hand[h] = min(max(m, need), top)
+        echo("grow: copies per seed " + ", ".join(f"{h} {c} ({hands.count(h)} seeds)"
+                                                  for h, c in per_hand.items()))
+    run_augment(hand=None, object_id=None, per_object=None, from_file=src, copies=m, out=dst,
+                seed=None, workers=workers, device=None, executor=executor, address=address,
+                copies_by_hand=per_hand)

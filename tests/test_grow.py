@@ -106,3 +106,25 @@ def test_a_killed_grow_resumes_to_the_same_file(grown):
                          "artifacts/grow/killed.parquet"))
     a, b = (pq.read_table(f) for f in (ref, grown / "artifacts" / "grow" / "killed.parquet"))
     assert a.equals(b)
+
+
+def test_target_per_hand_sizes_the_copies_by_the_seeds(grown):
+    import math
+
+    import yaml
+    p = yaml.safe_load((grown / "params.yaml").read_text())
+    seeds = pq.read_table(grown / FILTERED).column("stable").to_pylist().count(True)
+    target, expected, top = 5 * seeds, 0.5, 20
+    p["grow"].update(target_per_hand=target, expected_yield=expected, max_copies=top,
+                     copies=1)
+    (grown / "params.yaml").write_text(yaml.safe_dump(p))
+    out = assert_ok(in_project(grown, "grow", "--workers", 1, "--out",
+                               "artifacts/grow/targeted.parquet"))
+    want = min(max(1, math.ceil((target - seeds) / (seeds * expected))), top)   # 8
+    assert f"{JAW} {want} ({seeds} seeds)" in out
+    t = pq.read_table(grown / "artifacts" / "grow" / "targeted.parquet")
+    assert t.num_rows == want * seeds
+    p["grow"].update(max_copies=0)
+    (grown / "params.yaml").write_text(yaml.safe_dump(p))
+    assert_one_error(in_project(grown, "grow", "--out", "artifacts/grow/bad.parquet"),
+                     "params.yaml")
