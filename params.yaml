@@ -46,7 +46,7 @@ prior:
 
 augment:
   out: artifacts/augment/grasps.parquet    # synthesised grasps (input of `filter`)
-  per_object: 4                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 352)
+  per_object: 16               # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 1,408); grow adds more
   copies: 4                    # --from: perturbed copies per stable seed grasp
   device: auto                 # auto (CUDA when present) | cpu | cuda
   workers: 0                   # processes (one pair each at a time); 0 = every core; CUDA: 1
@@ -88,7 +88,7 @@ filter:
 grow:                          # MultiDex-style growth (stages/augment.py grow): stable grasps → perturbed, re-optimised copies
   seeds: artifacts/filter/grasps.parquet   # its stable rows are the seeds
   copies: 2                    # copies per seed at least (augment.synthesis.seed_* set the perturbation and schedule)
-  target_per_hand: 300         # a hand with fewer stable seeds gets more copies: ceil((target - seeds) / (seeds * expected_yield)) ...
+  target_per_hand: 400         # a hand with fewer stable seeds gets more copies: ceil((target - seeds) / (seeds * expected_yield)) ...
   expected_yield: 0.5          # ... the share of grown grasps assumed stable ...
   max_copies: 16               # ... at most this many per seed (0 target: every hand `copies`)
   out: artifacts/grow/grasps.parquet       # tested by the filter-grow stage → artifacts/filter_grow/grasps.parquet
