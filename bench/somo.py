@@ -4,6 +4,8 @@
     python bench/somo.py overfit [--hand H] [--object ID] [--steps N] [--n 32]
                                  [--grasps F | --synthesize N]
     python bench/somo.py speed   [--set FIELD=VALUE,… …] [--repeats 3] [--threads T]
+    python bench/somo.py scaling [--gt FILE …] [--fractions 0.0625,0.25,1]
+                                 [--steps-list 3000,10000,30000] [--n 8] [--out DIR]
 
 Every command takes ``--preset NAME`` (default ``cpu``) and ``--set FIELD=VALUE,…`` (DenoiserConfig
 fields replacing the preset's; ``speed`` takes several, one configuration each).
@@ -27,6 +29,14 @@ Run in a project whose stores are built (the default pipeline's ``dvc repro`` up
   objects × 16 grasps), ms per grasp; configurations interleaved, ``--repeats`` rounds, min and
   median (a shared VM's speed drifts, so compare within one run). IK is not included
   (``bench/ik.py``; the stage's ``ik_seconds``).
+
+- ``scaling``: the learning curve — the project's stable grasps (``--gt``: the filter outputs)
+  subsampled to each fraction of every (hand, object) pair's (at least one), a model trained for
+  each of ``--steps-list`` (``somo-data train --grasps --steps``, the project's other
+  parameters), each evaluated on the held-out objects (``somo-data evaluate --main-only
+  --n``): mean success % over hands, per-hand success, IK link error; ``scaling.json`` and
+  ``scaling.png`` in ``--out``. Run it after ``dvc repro`` (the stores, embeddings and
+  datasets it reads).
 
 Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
 """
@@ -284,9 +294,90 @@ def speed(a) -> None:
               f"{ms.min():6.1f} ms/grasp min, {np.median(ms):6.1f} median", flush=True)
 
 
+def _gt_subset(files: list[Path], fraction: float, dst: Path, seed: int = 0) -> int:
+    """The stable rows of ``files`` (each grasp once), ``fraction`` of each (hand, object)
+    pair's (at least one) kept at random (seeded), written as one filter output; its stable
+    count."""
+    import pyarrow as pa
+
+    from pipeline.grasps.store import read_grasp_union, write_grasps
+    t, meta = read_grasp_union(files)
+    t = t.filter(t.column("stable"))
+    hand = np.asarray(t.column("hand").to_pylist())
+    obj = np.asarray(t.column("object").to_pylist())
+    rng = np.random.default_rng(seed)
+    keep = []
+    for h, o in sorted(set(zip(hand.tolist(), obj.tolist()))):
+        idx = np.flatnonzero((hand == h) & (obj == o))
+        keep += sorted(rng.permutation(idx)[:max(1, int(round(fraction * len(idx))))].tolist())
+    sub = t.take(pa.array(sorted(keep)))
+    write_grasps(sub, dst, meta["hands"])
+    return sub.num_rows
+
+
+def scaling(a) -> None:
+    """The learning curve: success and IK error against GT grasps and training steps."""
+    import json
+    import subprocess
+
+    root = Path.cwd()
+    out = root / a.out
+    out.mkdir(parents=True, exist_ok=True)
+    files = [root / f for f in a.gt]
+    rows = []
+
+    def cli(*args: str) -> str:
+        r = subprocess.run([sys.executable, "-c", "from stages.cli import app; app()", *args],
+                           cwd=root, capture_output=True, text=True)
+        if r.returncode:
+            sys.exit(f"somo-data {' '.join(args)}: {r.stderr[-1500:]}")
+        return r.stdout
+
+    for f in [float(x) for x in a.fractions.split(",")]:
+        sub = out / f"gt_{f:g}.parquet"
+        n_gt = _gt_subset(files, f, sub)
+        for steps in [int(x) for x in a.steps_list.split(",")]:
+            run = out / f"gt{f:g}_steps{steps}"
+            t0 = time.perf_counter()
+            cli("train", "--steps", str(steps), "--grasps", str(sub), "--out-dir", str(run))
+            t_train = time.perf_counter() - t0
+            cli("evaluate", "--checkpoint", str(run / "model.safetensors"), "--main-only",
+                "--n", str(a.n), "--out-dir", str(run / "evaluate"))
+            m = json.loads((run / "evaluate" / "metrics.json").read_text())["main"]
+            rows.append({"fraction": f, "gt_grasps": n_gt, "steps": steps,
+                         "success_rate": float(np.mean([v["success_rate"] for v in m.values()])),
+                         "ik_error_mm": float(np.mean([v["ik_error_mm"] for v in m.values()])),
+                         "per_hand": {h: v["success_rate"] for h, v in m.items()},
+                         "annotation_free": [h for h, v in m.items() if v["annotation_free"]],
+                         "n_per_hand": next(iter(m.values()))["n"],
+                         "train_seconds": round(t_train, 1)})
+            print(json.dumps(rows[-1]), flush=True)
+    (out / "scaling.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print(f"\n{'GT':>6} {'steps':>6} {'Suc. %':>7} {'IK mm':>7} {'train s':>8}  per hand")
+    for r in rows:
+        print(f"{r['gt_grasps']:>6} {r['steps']:>6} {r['success_rate']:>7.1f} "
+              f"{r['ik_error_mm']:>7.1f} {r['train_seconds']:>8.0f}  "
+              + ", ".join(f"{h} {v:.1f}" for h, v in r["per_hand"].items()))
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    for f in sorted({r["fraction"] for r in rows}):
+        rr = [r for r in rows if r["fraction"] == f]
+        ax.plot([r["steps"] for r in rr], [r["success_rate"] for r in rr], marker="o",
+                label=f"{rr[0]['gt_grasps']} GT grasps")
+    ax.set_xscale("log")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("success % (held-out objects)")
+    ax.legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "scaling.png", dpi=120)
+    print(f"→ {out / 'scaling.json'}, {out / 'scaling.png'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["prior", "overfit", "speed"])
+    ap.add_argument("what", choices=["prior", "overfit", "speed", "scaling"])
     ap.add_argument("--preset", default="cpu", help="denoiser preset (pipeline/somo/config.py)")
     ap.add_argument("--set", nargs="*", default=[],
                     help="FIELD=VALUE,… DenoiserConfig overrides (speed: one configuration each)")
@@ -307,9 +398,16 @@ def main() -> None:
                     help="StepLR factor, applied at 1/3 and 2/3 of the steps")
     ap.add_argument("--n", type=int, default=200)
     ap.add_argument("--ddim-steps", type=int, default=100)
+    ap.add_argument("--gt", nargs="*", default=["artifacts/filter/grasps.parquet",
+                                                 "artifacts/filter_grow/grasps.parquet"],
+                    help="scaling: the filter outputs whose stable rows are subsampled")
+    ap.add_argument("--fractions", default="0.0625,0.25,1",
+                    help="scaling: shares of each pair's stable grasps (×1/16, ×1/4, ×1)")
+    ap.add_argument("--steps-list", default="3000,10000,30000", help="scaling: training steps")
+    ap.add_argument("--out", default="artifacts/scaling", help="scaling: output folder")
     a = ap.parse_args()
     print(f"torch threads {torch.get_num_threads()}")
-    {"prior": prior, "overfit": overfit, "speed": speed}[a.what](a)
+    {"prior": prior, "overfit": overfit, "speed": speed, "scaling": scaling}[a.what](a)
 
 
 if __name__ == "__main__":

@@ -73,6 +73,9 @@ def evaluate_model(
             help="allow objects the model was trained on (their figures are not an "
                  "evaluation)")] = False,
         out_dir: Annotated[Path | None, typer.Option(help="[params: evaluate.dir]")] = None,
+        main_only: Annotated[bool, typer.Option(
+            help="only the main condition (no sweep, partial view, ablation, refinement or "
+                 "synthesis baseline): a quick look at a checkpoint")] = False,
         seed: Annotated[int | None, typer.Option(help="[params: seed]")] = None,
 ) -> None:
     """The evaluate stage (DVC): success, diversity, efficiency, PF/DF on held-out objects."""
@@ -150,7 +153,7 @@ def evaluate_model(
     schedules = {"main": DDPMSchedule(info.diffusion)}
     noprior_s = param(params, "evaluate.noprior_checkpoint", str, root=root)
     noprior_hands = None
-    if noprior_s and free:
+    if noprior_s and free and not main_only:
         np_model, np_info = load_model(root / noprior_s)
         check_compatible(np_info, root / noprior_s, link_latent=tokens[0].latent.shape[1],
                          encoder_digest=info.encoder_digest)
@@ -172,9 +175,13 @@ def evaluate_model(
             raise ParamsError(f"{key} = {v!r} must be a list of step counts >= 0",
                               path=root / "params.yaml", fix=f"write {key}: [10, 25, 50]")
         steps_lists[key] = v
+    if main_only:
+        sweep, view, noprior_hands = [], -1, None
+        steps_lists = {k: [] for k in steps_lists}
     conds = conditions(main_guidance=sample_cfg.guidance, sweep=sweep,
                        partial_view=view if view >= 0 else None, noprior_hands=noprior_hands,
-                       synthesis=param(params, "evaluate.synthesis", bool, root=root),
+                       synthesis=param(params, "evaluate.synthesis", bool, root=root)
+                       and not main_only,
                        refine_steps=steps_lists["evaluate.refine_steps"],
                        synthesis_steps=steps_lists["evaluate.synthesis_steps"])
     assets = PhysicsAssets(hands_store, objects_store, param(params, "hands.dir", Path, root=root),

@@ -41,6 +41,9 @@ def train_model(
         = None,
         device: Annotated[str | None, typer.Option(
             help="auto | cpu | cuda [params: train.device]")] = None,
+        grasps: Annotated[list[Path] | None, typer.Option(
+            "--grasps", help="filter outputs whose stable rows are the GT path (repeatable) "
+                             "[params: train.grasps]")] = None,
 ) -> None:
     """The train stage (DVC): SOMO's denoiser on GT grasps + the morphology prior."""
     import numpy as np
@@ -75,7 +78,8 @@ def train_model(
     out_d = user_path(out_dir, root) if out_dir is not None else param(params, "train.dir", Path,
                                                                        root=root)
     dst = out_d / MODEL_FILE
-    grasps = grasp_files(params, "train.grasps", root)
+    gt_files = [user_path(g, root) for g in grasps] if grasps else \
+        grasp_files(params, "train.grasps", root)
     split_s = param(params, "train.split_file", str, root=root)
     split = split_objects(open_objects_store(objects_store),
                           eval_objects=string_list(params, "train.eval_objects", root=root),
@@ -96,7 +100,7 @@ def train_model(
                                                                root=root)
     init_path = user_path(Path(init_s), root) if init_s else None
 
-    data = build_training_set(grasps=grasps, hands_store=hands_store, embed_dir=embed_dir,
+    data = build_training_set(grasps=gt_files, hands_store=hands_store, embed_dir=embed_dir,
                               prior_dir=prior_dir, split=split, annotation_free=annotation_free,
                               prior_hands=prior_hands)
     encoder_digest = data.sources["encoder_digest"]
