@@ -46,12 +46,10 @@ def train_model(
                              "[params: train.grasps]")] = None,
 ) -> None:
     """The train stage (DVC): SOMO's denoiser on GT grasps + the morphology prior."""
-    import numpy as np
     import torch
     from tqdm import tqdm
 
     from pipeline.grasps.splits import split_objects
-    from pipeline.hands.store import read_hand
     from pipeline.objects.store import open_objects_store
     from pipeline.somo.checkpoint import check_compatible, load_model, save_model
     from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
