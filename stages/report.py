@@ -125,6 +125,7 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
         guidance_curve,
         loss_curves,
         render_grid,
+        scaling_curve,
         success_per_hand,
         success_time_curve,
     )
@@ -166,6 +167,9 @@ def report(out: Annotated[Path | None, typer.Option(help="[params: report.out]")
                             and r["condition"] in ("full", "guidance")), np.nan)
                       for s in sweep] for h in hands}
         plots["guidance sweep"] = guidance_curve(sweep, curves, dict(zip(hands, free)))
+    scaling = root / "artifacts" / "scaling" / "scaling.json"   # bench/somo.py scaling, if run
+    if scaling.is_file():
+        plots["learning curve"] = scaling_curve(json.loads(scaling.read_text()))
     card_path = param(params, "card.out", Path, root=root)
     card = json.loads(card_path.read_text()) if card_path.is_file() else None
     if card:

@@ -127,6 +127,25 @@ def card_histograms(card: dict) -> bytes:
     return _png(fig)
 
 
+def scaling_curve(rows: list[dict]) -> bytes:
+    """The learning curve (``bench/somo.py scaling``): mean success % against training steps
+    (log x), one line per GT dataset size."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 3.2))
+    for f in sorted({r["fraction"] for r in rows}):
+        rr = sorted((r for r in rows if r["fraction"] == f), key=lambda r: r["steps"])
+        ax.plot([r["steps"] for r in rr], [r["success_rate"] for r in rr], marker="o",
+                label=f"{rr[0]['gt_grasps']} GT grasps")
+    ax.set_xscale("log")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(frameon=False, fontsize=8)
+    ax.set_title("Learning curve (bench/somo.py scaling)", fontsize=10)
+    ax.spines[["top", "right"]].set_visible(False)
+    return _png(fig)
+
+
 def loss_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
     """Training losses: name → (step (n,), loss (n,)), smoothed over 50 steps."""
     plt = _plt()
