@@ -159,6 +159,86 @@ stages:
     outs:
       - artifacts/filter/grasps.parquet
 
+  # MultiDex-style growth: every stable grasp of the filter output perturbed grow.copies times
+  # and re-optimised (the augment library, from seeds); resumable like augment
+  # (artifacts/grow/.grasps.parquet.parts/).
+  grow:
+    cmd: somo-data grow
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/store
+      - pipeline/synthesis
+      - schemas
+      - stages/augment.py
+      - stages/common.py
+    params:
+      - seed
+      - hands.store
+      - objects.store
+      - augment.synthesis
+      - grow
+    outs:
+      - artifacts/grow/grasps.parquet
+
+  # The grown grasps through the same stability test as the filter stage.
+  filter-grow:
+    cmd: somo-data filter --grasps ${grow.out} --out artifacts/filter_grow/grasps.parquet
+    deps:
+      - artifacts/grow/grasps.parquet
+      - artifacts/hands.zarr
+      - artifacts/objects.zarr
+      - data/hands
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/objects
+      - pipeline/physics
+      - pipeline/store
+      - schemas
+      - stages/common.py
+      - stages/filter.py
+    params:
+      - hands.store
+      - hands.dir
+      - objects.store
+      - grow.out
+      - filter.chunk
+      - filter.dataset_mode
+      - filter.hull_vertices
+      - filter.simulator
+      - filter.protocol
+    outs:
+      - artifacts/filter_grow/grasps.parquet
+
+  # The dataset card: what the filtered dataset holds (report section; users read it first).
+  card:
+    cmd: somo-data card
+    deps:
+      - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
+      - artifacts/hands.zarr
+      - pipeline/core
+      - pipeline/geometry
+      - pipeline/grasps
+      - pipeline/hands
+      - pipeline/store
+      - schemas
+      - stages/card.py
+      - stages/common.py
+    params:
+      - hands.store
+      - card
+    outs:
+      - artifacts/filter/card.json
+
   # The frozen shape encoder. Its corpus (pipeline/shape/corpus.py) comes from pybullet_data and
   # the project's generators only, never from data/hands: adding a hand does not retrain it.
   # The corpus leaves out the evaluation objects and their near-duplicates (the encoder never
@@ -246,6 +326,7 @@ stages:
     cmd: somo-data train
     deps:
       - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - artifacts/prior
@@ -281,6 +362,7 @@ stages:
     cmd: somo-data train --prior-weight 0 --out-dir artifacts/train_noprior
     deps:
       - artifacts/filter/grasps.parquet
+      - artifacts/filter_grow/grasps.parquet
       - artifacts/hands.zarr
       - artifacts/objects.zarr
       - artifacts/prior
@@ -326,6 +408,7 @@ stages:
       - pipeline/shape
       - pipeline/somo
       - pipeline/store
+      - pipeline/synthesis
       - schemas
       - stages/common.py
       - stages/sample.py
@@ -335,6 +418,7 @@ stages:
       - objects.store
       - embed.dir
       - sample
+      - augment.synthesis
     outs:
       - artifacts/sample/grasps.parquet
 
@@ -391,6 +475,7 @@ stages:
   report:
     cmd: somo-data report
     deps:
+      - artifacts/filter/card.json
       - artifacts/evaluate
       - artifacts/train
       - artifacts/train_noprior
@@ -411,6 +496,7 @@ stages:
       - stages/common.py
       - stages/report.py
     params:
+      - card.out
       - hands.store
       - hands.dir
       - objects.store

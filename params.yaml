@@ -46,7 +46,7 @@ prior:
 
 augment:
   out: artifacts/augment/grasps.parquet    # synthesised grasps (input of `filter`)
-  per_object: 4                # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 352)
+  per_object: 16               # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 1,408); grow adds more
   copies: 4                    # --from: perturbed copies per stable seed grasp
   device: auto                 # auto (CUDA when present) | cpu | cuda
   workers: 0                   # processes (one pair each at a time); 0 = every core; CUDA: 1
@@ -84,6 +84,20 @@ filter:
     max_displacement: 0.02     # m, stable if |end - start| <= this (D(R,O): 2 cm)
     max_drift: 0.05            # m, dataset mode: |end - initial| <= this (D(R,O): 5 cm)
     max_penetration: 0.005     # m, a grasp starting deeper inside the object is never stable (D(R,O)'s depth check: 5 mm)
+
+grow:                          # MultiDex-style growth (stages/augment.py grow): stable grasps → perturbed, re-optimised copies
+  seeds: artifacts/filter/grasps.parquet   # its stable rows are the seeds
+  copies: 2                    # copies per seed at least (augment.synthesis.seed_* set the perturbation and schedule)
+  target_per_hand: 400         # a hand with fewer stable seeds gets more copies: ceil((target - seeds) / (seeds * expected_yield)) ...
+  expected_yield: 0.5          # ... the share of grown grasps assumed stable ...
+  max_copies: 16               # ... at most this many per seed (0 target: every hand `copies`)
+  out: artifacts/grow/grasps.parquet       # tested by the filter-grow stage → artifacts/filter_grow/grasps.parquet
+
+card:                          # the dataset card (stages/card.py)
+  inputs:                      # the dataset's filter outputs, each grasp counted once
+    - artifacts/filter/grasps.parquet
+    - artifacts/filter_grow/grasps.parquet
+  out: artifacts/filter/card.json
 
 encoder:                       # the frozen shape encoder (TripoSG VAE architecture), pretrained locally
   preset: tiny                 # tiny | small | triposg (the released architecture, 28.5 M encoder parameters)
@@ -124,7 +138,9 @@ train:                         # SOMO's denoiser (pipeline/somo/): GT path + mor
   dir: artifacts/train         # model.safetensors (weights + configuration + input digests),
                                # losses.tsv (loss per step: dvc plots), metrics.json (dvc metrics)
   resume_dir: .cache/train     # resume states of runs in progress (a killed run continues)
-  grasps: artifacts/filter/grasps.parquet  # its stable rows are the GT path ("" = prior only)
+  grasps:                      # the stable rows of these filter outputs are the GT path (each grasp once; [] = prior only)
+    - artifacts/filter/grasps.parquet
+    - artifacts/filter_grow/grasps.parquet
   split_file: ""               # {"train": [...], "validate": [...]} by object id; "" = eval_objects
   eval_objects:                # held out by shape: whole families the model (and the encoder's
     - somo+torus_4cm           # corpus) never see at any size; `train` refuses an evaluation
@@ -165,6 +181,8 @@ sample:                        # grasps from the model (pipeline/somo/sampler.py
     batch_size: 256
     threads: 0                 # CPU: batches denoised this many at a time, a thread each (0 = cores)
   ik: {}                       # pipeline/hands/ik.py IKConfig overrides (64 LM iterations, ...)
+  refine:                      # after IK, a short optimisation under augment's energy (beyond the paper)
+    steps: 0                   # 0 = off (the paper's pipeline)
 
 evaluate:                      # the paper's tables on the held-out objects (pipeline/evaluation/)
   dir: artifacts/evaluate      # pairs.parquet, grasps/<condition>.parquet, metrics.json, ...
@@ -173,6 +191,8 @@ evaluate:                      # the paper's tables on the held-out objects (pip
   partial_view: 0              # one-side partial clouds: the embed stage's view 0 (-1 = none)
   noprior_checkpoint: artifacts/train_noprior/model.safetensors   # the ablation ("" = none)
   synthesis: true              # the non-learned baseline: augment's optimiser on the same pairs
+  synthesis_steps: [25, 50, 100]   # ... also at these optimiser steps (the success-time curve)
+  refine_steps: [10, 25, 50]   # the main condition's grasps refined by these steps (beyond the paper)
   workers: 0                   # simulation / synthesis processes; 0 = every core
 
 report:                        # one self-contained HTML page (pipeline/report/)

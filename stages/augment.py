@@ -14,6 +14,13 @@ Finished pairs are kept as parts beside the output (``.<out name>.parts/``): a k
 rerun, resumes them and writes the same file as an uninterrupted run. The pairs run in local
 worker processes or as Ray tasks (``augment.executor``, ``--executor``; the same output).
 The DVC pipeline runs the output through ``filter``; the dataset is the stable subset.
+
+``somo-data grow`` (the ``grow`` DVC stage) is the growth from seeds with the pipeline's own
+seeds: every stable grasp of the filter output (``grow.seeds``) perturbed ``grow.copies`` times
+and re-optimised on a shorter, cooler schedule (``augment.synthesis.seed_*``) into ``grow.out``
+— MultiDex-style growth; the ``filter-grow`` stage tests those grasps and ``train`` reads the
+union of both filter outputs. Seeds near a stable grasp land near one far more often than
+from-scratch starts do: once the first stable grasps exist, the cheapest way to more.
 """
 
 from __future__ import annotations
@@ -27,7 +34,12 @@ import typer
 
 from pipeline.core.devices import default_workers, pick_device
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.executors import ADDRESS_HELP, EXECUTORS, INSTALL_FIX, executor_choice
+from pipeline.core.executors import (
+    ADDRESS_HELP,
+    EXECUTORS,
+    INSTALL_FIX,
+    executor_choice,
+)
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.provenance import package_version
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
@@ -63,10 +75,22 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
             address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
             ) -> None:
     """The augment stage (DVC): synthesise grasps (or grow a seed set) by energy optimisation."""
+    run_augment(hand=hand, object_id=object_id, per_object=per_object, from_file=from_file,
+                copies=copies, out=out, seed=seed, workers=workers, device=device,
+                executor=executor, address=address)
+
+
+def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_object: int | None,
+                from_file: Path | None, copies: int | None, out: Path | None, seed: int | None,
+                workers: int | None, device: str | None, executor: str | None,
+                address: str | None, copies_by_hand: dict[str, int] | None = None) -> None:
+    """The augment command's work (also the grow command's): ``copies_by_hand`` gives a hand's
+    seeds their own number of copies (from seeds only; others get ``copies``)."""
     import numpy as np
     import pyarrow as pa
     from tqdm import tqdm
 
+    from pipeline.core.clock import process_tree_cpu
     from pipeline.grasps.store import read_grasps, write_grasps
     from pipeline.grasps.table import grasp_table, hand_meta, select_rows
     from pipeline.hands.store import read_hand, require_hands
@@ -83,7 +107,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         seeds_by_pair,
     )
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), process_tree_cpu()
     root, params = context()
     hands_store = param(params, "hands.store", Path, root=root)
     objects_store = param(params, "objects.store", Path, root=root)
@@ -100,6 +124,7 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     object_names = require_objects(object_id, objects_store)
 
     jobs: list[tuple[str, str, Any]] = []   # (hand, object, None | (root_pose, q))
+    seed_ids: dict[tuple[str, str], list[str]] = {}
     if from_file is not None:
         m = option_or_param(copies, params, "augment.copies", int, root=root)
         if m < 1:
@@ -111,7 +136,9 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         if missing:
             raise InputError(f"seed object(s) {missing[:5]} are not in the objects store",
                              path=src, fix="add them to data/objects/ and rerun objects build")
-        jobs = list(seeds_by_pair(seeds))
+        grouped = seeds_by_pair(seeds)
+        jobs = [(h, o, arrays) for h, o, arrays, _ in grouped]
+        seed_ids = {(h, o): ids for h, o, _, ids in grouped}
         fmt, n_per, label = "augment", m, f"{m} copies per seed"
     else:
         n_per = option_or_param(per_object, params, "augment.per_object", int, root=root)
@@ -121,7 +148,8 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         jobs = [(h, o, None) for h in hand or hand_names for o in object_id or object_names]
         fmt, label = "synth", f"{n_per} per (hand, object)"
 
-    total = sum(n_per * (len(j[2][1]) if j[2] is not None else 1) for j in jobs)
+    total = sum((copies_by_hand or {}).get(j[0], n_per) * len(j[2][1]) if j[2] is not None
+                else n_per for j in jobs)
     on_ray = " (Ray tasks)" if where_executor == "ray" else ""
     echo(f"augment: {len(jobs)} (hand, object) pairs, {label}, {total} grasps on {dev}{on_ray}")
     bar = tqdm(total=total, unit="grasp", desc="augment", disable=not stderr_is_tty(),
@@ -134,7 +162,11 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
         bar.set_postfix_str(f"{r.hand} × {r.object_id}: "
                             f"{len(r.result.q) / max(r.seconds, 1e-9):.1f} grasps/s")
 
-    tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_per, cfg,
+    def n_of(h: str) -> int:
+        return (copies_by_hand or {}).get(h, n_per) if seeds_arr_mode else n_per
+
+    seeds_arr_mode = from_file is not None
+    tasks = [PairTask(str(hands_store), str(objects_store), h, o, n_of(h), cfg,
                       pair_seed(seed_, h, o), str(dev), seeds_arr) for h, o, seeds_arr in jobs]
     n_workers = 1 if dev.type == "cuda" else min(n_workers, len(tasks))
     parts = ResumeFolder(parts_folder(dst), pairs_key(tasks),
@@ -147,13 +179,23 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     bar.close()
     version = package_version("augment/1")
     metas = {r.hand: hand_meta(read_hand(hands_store, r.hand)) for r in results}
+    def extra(r: PairResult) -> dict:
+        cols = energy_columns(r.result.energy)
+        if seed_ids:                         # grown: which stable grasp each copy came from
+            ids = np.asarray(seed_ids[(r.hand, r.object_id)], dtype=object)
+            cols["seed_grasp_id"] = ids[np.asarray(r.result.seed_index, np.int64)].tolist()
+        return cols
+
     table = pa.concat_tables([
         grasp_table(r.hand, r.object_id, r.result.root_pose, r.result.q,
                     source=f"augment:{fmt}", source_format=fmt, version=version,
-                    extra=energy_columns(r.result.energy)) for r in results])
+                    extra=extra(r)) for r in results])
+    cpu = process_tree_cpu() - c0
+    pair_cpu = float(np.nansum([r.cpu_seconds for r in results]))
     info = {"augment": {"mode": fmt, "seed": seed_, "n": n_per, "device": str(dev),
                         "synthesis": {f.name: getattr(cfg, f.name) for f in fields(cfg)},
-                        "from": str(from_file) if from_file else None}}
+                        "from": str(from_file) if from_file else None,
+                        "cpu_seconds": round(cpu, 2), "pair_cpu_seconds": round(pair_cpu, 2)}}
     write_grasps(table, dst, metas, extra=info)
     ResumeFolder.remove(parts.folder)
     e = {c: table.column(c).to_numpy() for c in table.column_names if c.startswith("energy_")}
@@ -165,4 +207,62 @@ def augment(hand: Annotated[list[str] | None, typer.Option(
     if e:
         echo("  median energies: " + ", ".join(f"{k[7:]} {np.median(v):.4g}"
                                                 for k, v in e.items()))
-    echo(f"  total {time.perf_counter() - t0:.1f} s")
+    n = table.num_rows
+    echo(f"  throughput: {n} grasps, {cpu:.1f} CPU-s this run on this machine (workers "
+         f"included; the pairs' own {pair_cpu:.1f}): {pair_cpu / max(n, 1):.3f} CPU-s per grasp, "
+         f"{60 * n / max(pair_cpu, 1e-9):.0f} grasps per CPU-minute; "
+         f"{time.perf_counter() - t0:.1f} s wall")
+
+
+@reports_errors
+def grow(seeds: Annotated[Path | None, typer.Option(
+             help="a filter output whose stable rows are the seeds [params: grow.seeds]")] = None,
+         copies: Annotated[int | None, typer.Option(
+             help="perturbed, re-optimised copies per seed [params: grow.copies]")] = None,
+         out: Annotated[Path | None, typer.Option(
+             help="output grasps Parquet [params: grow.out]")] = None,
+         workers: Annotated[int | None, typer.Option(
+             help="processes, one (hand, object) pair each at a time "
+                  "[params: augment.workers; 0 = every core]")] = None,
+         executor: Annotated[str | None, typer.Option(
+             help=f"where the pairs run: {' | '.join(EXECUTORS)} (Ray tasks: {INSTALL_FIX}) "
+                  "[params: augment.executor]")] = None,
+         address: Annotated[str | None, typer.Option(help=ADDRESS_HELP)] = None,
+         ) -> None:
+    """The grow stage (DVC): perturbed, re-optimised copies of every stable grasp.
+
+    With ``grow.target_per_hand`` > 0 a hand with few stable seeds gets more copies of each:
+    ``ceil((target − seeds) / (seeds · grow.expected_yield))``, between ``grow.copies`` and
+    ``grow.max_copies`` — the budget goes where the stable grasps are missing.
+    """
+    import math
+
+    from pipeline.grasps.store import read_grasps
+    from pipeline.synthesis.pairs import seed_grasps
+
+    root, params = context()
+    src = user_path(seeds, root) if seeds is not None else param(params, "grow.seeds", Path,
+                                                                 root=root)
+    dst = user_path(out, root) if out is not None else param(params, "grow.out", Path, root=root)
+    m = option_or_param(copies, params, "grow.copies", int, root=root)
+    target = param(params, "grow.target_per_hand", int, root=root)
+    top = param(params, "grow.max_copies", int, root=root)
+    expected = param(params, "grow.expected_yield", float, root=root)
+    if m < 1 or top < m or target < 0 or not 0 < expected <= 1:
+        raise ParamsError(f"grow: copies {m}, max_copies {top}, target_per_hand {target}, "
+                          f"expected_yield {expected}", path=root / "params.yaml",
+                          fix="1 <= copies <= max_copies, target_per_hand >= 0, "
+                              "0 < expected_yield <= 1")
+    per_hand = None
+    if target and copies is None:
+        hands = seed_grasps(read_grasps(src)[0], src).column("hand").to_pylist()
+        per_hand = {}
+        for h in sorted(set(hands)):
+            k = hands.count(h)
+            need = math.ceil(max(target - k, 0) / (k * expected))
+            per_hand[h] = min(max(m, need), top)
+        echo("grow: copies per seed " + ", ".join(f"{h} {c} ({hands.count(h)} seeds)"
+                                                  for h, c in per_hand.items()))
+    run_augment(hand=None, object_id=None, per_object=None, from_file=src, copies=m, out=dst,
+                seed=None, workers=workers, device=None, executor=executor, address=address,
+                copies_by_hand=per_hand)

@@ -20,7 +20,7 @@ import typer
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import InputError, ParamsError
-from pipeline.core.params import config_from_params, param, string_list
+from pipeline.core.params import config_from_params, grasp_files, param, string_list
 from pipeline.core.paths import relative_to_root
 from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
@@ -41,14 +41,15 @@ def train_model(
         = None,
         device: Annotated[str | None, typer.Option(
             help="auto | cpu | cuda [params: train.device]")] = None,
+        grasps: Annotated[list[Path] | None, typer.Option(
+            "--grasps", help="filter outputs whose stable rows are the GT path (repeatable) "
+                             "[params: train.grasps]")] = None,
 ) -> None:
     """The train stage (DVC): SOMO's denoiser on GT grasps + the morphology prior."""
-    import numpy as np
     import torch
     from tqdm import tqdm
 
     from pipeline.grasps.splits import split_objects
-    from pipeline.hands.store import read_hand
     from pipeline.objects.store import open_objects_store
     from pipeline.somo.checkpoint import check_compatible, load_model, save_model
     from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
@@ -75,8 +76,8 @@ def train_model(
     out_d = user_path(out_dir, root) if out_dir is not None else param(params, "train.dir", Path,
                                                                        root=root)
     dst = out_d / MODEL_FILE
-    grasps_s = param(params, "train.grasps", str, root=root)
-    grasps = root / grasps_s if grasps_s else None
+    gt_files = [user_path(g, root) for g in grasps] if grasps else \
+        grasp_files(params, "train.grasps", root)
     split_s = param(params, "train.split_file", str, root=root)
     split = split_objects(open_objects_store(objects_store),
                           eval_objects=string_list(params, "train.eval_objects", root=root),
@@ -97,7 +98,7 @@ def train_model(
                                                                root=root)
     init_path = user_path(Path(init_s), root) if init_s else None
 
-    data = build_training_set(grasps=grasps, hands_store=hands_store, embed_dir=embed_dir,
+    data = build_training_set(grasps=gt_files, hands_store=hands_store, embed_dir=embed_dir,
                               prior_dir=prior_dir, split=split, annotation_free=annotation_free,
                               prior_hands=prior_hands)
     encoder_digest = data.sources["encoder_digest"]

@@ -34,12 +34,14 @@ def somo_params(**train) -> dict:
     p["embed"].update(partial_views=2, object_points=512, object_tokens=16, link_tokens=16,
                       object_subsets=2)
     p["filter"]["workers"] = 1
-    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None)
+    p["train"].update(eval_objects=[SPHERE], annotation_free=[THREE], prior_hands=None,
+                      grasps=["artifacts/filter/grasps.parquet"])
     p["train"]["config"].update(steps=12, batch_size=8, checkpoint_every=4, lr=1e-3)
     p["train"].update(train)
     p["sample"].update(n=2)
     p["sample"]["config"].update(steps=8, batch_size=64)
-    p["evaluate"].update(n=2, guidance=[1.25, 2.0], workers=1)
+    p["evaluate"].update(n=2, guidance=[1.25, 2.0], workers=1, refine_steps=[5],
+                         synthesis_steps=[10])
     p["augment"]["synthesis"] = {"n_steps": 40, "batch_size": 16}
     return p
 
