@@ -124,6 +124,8 @@ stages:
       - augment.synthesis
     outs:
       - artifacts/augment/grasps.parquet
+      - artifacts/augment/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
+          cache: false
 
   # A killed run resumes: finished work units stay in artifacts/filter/.grasps.parquet.parts/
   # (not a DVC output) until the output is written. filter.workers and filter.executor (local
@@ -158,6 +160,8 @@ stages:
       - filter.protocol
     outs:
       - artifacts/filter/grasps.parquet
+      - artifacts/filter/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
+          cache: false
 
   # MultiDex-style growth: every stable grasp of the filter output perturbed grow.copies times
   # and re-optimised (the augment library, from seeds); resumable like augment
@@ -186,6 +190,8 @@ stages:
       - grow
     outs:
       - artifacts/grow/grasps.parquet
+      - artifacts/grow/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
+          cache: false
 
   # The grown grasps through the same stability test as the filter stage.
   filter-grow:
@@ -217,6 +223,8 @@ stages:
       - filter.protocol
     outs:
       - artifacts/filter_grow/grasps.parquet
+      - artifacts/filter_grow/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
+          cache: false
 
   # The dataset card: what the filtered dataset holds (report section; users read it first).
   card:
@@ -224,6 +232,8 @@ stages:
     deps:
       - artifacts/filter/grasps.parquet
       - artifacts/filter_grow/grasps.parquet
+      - artifacts/filter/grasps.cost.json
+      - artifacts/filter_grow/grasps.cost.json
       - artifacts/hands.zarr
       - pipeline/core
       - pipeline/geometry

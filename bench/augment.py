@@ -64,12 +64,14 @@ def measure(proj: Path, hand: str, batch: int, steps: int | None) -> dict:
         if steps is not None:
             (proj / "params.yaml").write_text(text)
     _cli(proj, "filter", "--grasps", str(synth), "--out", str(filt))
+    from pipeline.core.clock import read_cost
     from pipeline.grasps.store import read_grasps
-    t, meta = read_grasps(filt)
+    t, _ = read_grasps(filt)
+    cost = read_cost(filt)                              # augment's record carried by filter's
     stable = np.asarray(t.column("stable").to_pylist())
     n = len(stable)
-    pair_cpu = meta["augment"]["pair_cpu_seconds"]
-    filt_cpu = meta["filter"]["cpu_seconds"]
+    pair_cpu = cost["augment"]["pair_cpu_seconds"]
+    filt_cpu = cost["filter"]["cpu_seconds"]
     from pipeline.grasps.diversity import diversity
     from pipeline.hands.store import read_hand
     a = read_hand(proj / "artifacts" / "hands.zarr", hand).attrs

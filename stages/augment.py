@@ -90,7 +90,7 @@ def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_obje
     import pyarrow as pa
     from tqdm import tqdm
 
-    from pipeline.core.clock import process_tree_cpu
+    from pipeline.core.clock import process_tree_cpu, write_cost
     from pipeline.grasps.store import read_grasps, write_grasps
     from pipeline.grasps.table import grasp_table, hand_meta, select_rows
     from pipeline.hands.store import read_hand, require_hands
@@ -194,9 +194,11 @@ def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_obje
     pair_cpu = float(np.nansum([r.cpu_seconds for r in results]))
     info = {"augment": {"mode": fmt, "seed": seed_, "n": n_per, "device": str(dev),
                         "synthesis": {f.name: getattr(cfg, f.name) for f in fields(cfg)},
-                        "from": str(from_file) if from_file else None,
-                        "cpu_seconds": round(cpu, 2), "pair_cpu_seconds": round(pair_cpu, 2)}}
+                        "from": str(from_file) if from_file else None}}
     write_grasps(table, dst, metas, extra=info)
+    write_cost(dst, {"augment": {"cpu_seconds": round(cpu, 2),
+                                 "pair_cpu_seconds": round(pair_cpu, 2),
+                                 "wall_seconds": round(time.perf_counter() - t0, 2)}})
     ResumeFolder.remove(parts.folder)
     e = {c: table.column(c).to_numpy() for c in table.column_names if c.startswith("energy_")}
     echo(f"  wrote {table.num_rows} grasps → {dst}")

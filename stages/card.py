@@ -17,6 +17,7 @@ from typing import Annotated
 import typer
 
 from pipeline.core.atomic import atomic_path
+from pipeline.core.clock import read_cost
 from pipeline.core.errors import InputError
 from pipeline.core.params import grasp_files, param
 from stages.common import context, echo, reports_errors, user_path
@@ -57,7 +58,8 @@ def card(inputs: Annotated[list[Path] | None, typer.Option(
         hands[h] = {k: list(a[k]) for k in ("joint_names", "joint_types", "dof_names")}
     described = []
     for i, (f, s, m) in enumerate(zip(files, union["sources"], metas)):
-        flt, aug = m.get("filter", {}), m.get("augment", {})
+        cost = read_cost(f)                    # the sidecar: augment's and filter's CPU time
+        flt, aug = cost.get("filter", {}), cost.get("augment", {})
         cpu = [x for x in (aug.get("cpu_seconds"), flt.get("cpu_seconds")) if x is not None]
         described.append({"file": f.relative_to(root).as_posix() if f.is_relative_to(root)
                           else str(f), "role": ROLES[min(i, len(ROLES) - 1)],

@@ -67,7 +67,7 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     ones."""
     from tqdm import tqdm
 
-    from pipeline.core.clock import process_tree_cpu
+    from pipeline.core.clock import process_tree_cpu, read_cost, write_cost
     from pipeline.grasps.store import read_grasps, write_grasps
     from pipeline.grasps.table import select_rows
     from pipeline.hands.store import require_hands
@@ -152,9 +152,13 @@ def filter_grasps(grasps: Annotated[Path | None, typer.Option(
     cpu = process_tree_cpu() - c0
     extra["filter"] = {"protocol": asdict(protocol), "protocol_hash": protocol.digest(engine),
                        "simulator": simulator_name(engine), "dataset_mode": ds_mode,
-                       "push_order": list(PUSH_ORDER), "input": source, "selection": selection,
-                       "cpu_seconds": round(cpu, 2), "tested": run.tested}
+                       "push_order": list(PUSH_ORDER), "input": source, "selection": selection}
     write_grasps(result, dst, meta["hands"], extra=extra)
+    # what this run cost (a resumed run counts only what it tested), beside what made the input
+    write_cost(dst, {**read_cost(src),
+                     "filter": {"cpu_seconds": round(cpu, 2), "tested": run.tested,
+                                "wall_seconds": round(time.perf_counter() - t0, 2),
+                                "executor": where_executor}})
     finish(dst)
 
     stable = result.column("stable").to_numpy(zero_copy_only=False)

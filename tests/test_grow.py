@@ -16,6 +16,7 @@ from cli import assert_ok, assert_one_error, in_project
 from processes import cli_process
 from somo_project import JAW, build_somo_project
 
+from pipeline.core.clock import read_cost
 from pipeline.grasps.store import read_grasp_union, read_grasps
 from pipeline.grasps.table import pose_matrices
 
@@ -52,7 +53,8 @@ def test_copies_keep_their_seed_hand_and_object_and_validate(grown):
     d = np.array([np.linalg.norm(t[:3, 3] - seed_T[g][:3, 3]) for t, g in zip(T, ids)])
     assert d.max() < 0.05 and len(set(out.column("grasp_id").to_pylist())) == out.num_rows
     assert not set(out.column("grasp_id").to_pylist()) & set(by_id)
-    assert meta["augment"]["cpu_seconds"] > 0
+    assert "cpu_seconds" not in meta["augment"]          # run cost: a sidecar, not the artifact
+    assert read_cost(grown / GROWN)["augment"]["cpu_seconds"] > 0
 
 
 def test_union_reads_each_grasp_once(grown):

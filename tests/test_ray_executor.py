@@ -13,6 +13,7 @@ protocol (as tests/test_filter.py), a short synthesis schedule (as tests/test_au
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import threading
@@ -103,6 +104,8 @@ def same_file(a: Path, b: Path) -> None:
     assert ta.column_names == tb.column_names
     for c in ta.column_names:
         assert ta.column(c).to_pylist() == tb.column(c).to_pylist(), c
+    ma, mb = (json.loads(t.schema.metadata[b"somo"]) for t in (ta, tb))
+    assert ma == mb, [(k, ma.get(k), mb.get(k)) for k in ma if ma.get(k) != mb.get(k)]
     assert ta.schema.metadata == tb.schema.metadata
     assert a.read_bytes() == b.read_bytes()
 
