@@ -8,7 +8,8 @@ fixtures of tests/dense_assets.py). Each runs ``hands build``, ``objects build``
 and ``report`` through the installed ``somo-data`` script at the test sizes (tests/somo_project's
 parameters; a tiny random encoder) and prints per stage: seconds of wall clock and the peak
 resident memory of the stage's process tree (``wait4``'s ``ru_maxrss``: the largest of the
-process and the children it waited for).
+process and the children it waited for; the projects are built in a child process, so the
+bench's own memory is not in it).
 
     python bench/dense_meshes.py [--keep DIR]
 """
@@ -71,13 +72,16 @@ def _project(root: Path, dense: bool) -> None:
 
 def _run(cmd: list[str], cwd: Path) -> tuple[float, float]:
     """(seconds, peak RSS in MiB) of one ``somo-data`` command; exits on failure."""
-    exe = shutil.which("somo-data") or "somo-data"
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([exe, *cmd], cwd=cwd, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    _, status, usage = os.wait4(proc.pid, 0)
-    dt = time.perf_counter() - t0
-    err = proc.stderr.read() if proc.stderr else ""
+    beside = Path(sys.executable).with_name("somo-data")      # the running venv's script first
+    exe = str(beside) if beside.exists() else shutil.which("somo-data") or "somo-data"
+    with tempfile.TemporaryFile("w+") as log:                  # no pipe to fill while we wait
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([exe, *cmd], cwd=cwd, stdout=subprocess.DEVNULL, stderr=log,
+                                text=True)
+        _, status, usage = os.wait4(proc.pid, 0)
+        dt = time.perf_counter() - t0
+        log.seek(0)
+        err = log.read()
     if os.waitstatus_to_exitcode(status) != 0:
         sys.exit(f"somo-data {' '.join(cmd)} failed in {cwd}:\n{err[-2000:]}")
     return dt, usage.ru_maxrss / 1024
@@ -86,7 +90,12 @@ def _run(cmd: list[str], cwd: Path) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--keep", type=Path, help="build the projects here and keep them")
+    ap.add_argument("--build", type=Path, help=argparse.SUPPRESS)     # internal: one project
+    ap.add_argument("--dense", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.build is not None:
+        _project(a.build, a.dense)
+        return
     base = a.keep or Path(tempfile.mkdtemp(prefix="bench-dense-"))
     rows: dict[str, dict[str, tuple[float, float]]] = {}
     try:
@@ -94,7 +103,11 @@ def main() -> None:
             proj = base / name
             if proj.exists():
                 shutil.rmtree(proj)
-            _project(proj, dense)
+            # built in a child process: Linux counts the RSS a process had before exec in
+            # the ru_maxrss of what it runs, so this process stays small (stdlib only) and each
+            # stage's peak is the stage's own
+            subprocess.run([sys.executable, __file__, "--build", str(proj),
+                            *(["--dense"] if dense else [])], check=True)
             rows[name] = {}
             for label, cmd in STAGES:
                 rows[name][label] = _run(cmd, proj)

@@ -75,8 +75,10 @@ def card(inputs: Annotated[list[Path] | None, typer.Option(
         g = v["grown"]
         grown = (f"; grown {g['stable']} / {g['grasps']} ({g['yield_pct']} %)"
                  if g["grasps"] else "")
+        div = " / ".join(f"{v[k]} {u}" for k, u in (("diversity_rad", "rad"), ("diversity_m", "m"))
+                         if v[k] is not None) or "–"
         echo(f"  {h:<24} stable {v['stable']:>6} / {v['grasps']:<6} ({v['yield_pct']} %), "
-             f"Div. {v['diversity_rad']} rad{grown}")
+             f"Div. {div}{grown}")
     if c["stable_per_cpu_minute"] is not None:
         echo(f"  {c['cpu_seconds']} CPU-s recorded by the stages: "
              f"{c['stable_per_cpu_minute']} stable grasps per CPU-minute")
