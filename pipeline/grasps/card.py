@@ -66,6 +66,7 @@ def dataset_card(table: pa.Table, origin: np.ndarray, hands: dict[str, dict[str,
     for h in sorted(set(hand.tolist())):
         m = hand == h
         d_rad, d_m = _div(table, m & stable, hands[h])
+        s_rad, _ = _div(table, m & stable & ~grown, hands[h])
         g_rad, _ = _div(table, m & stable & grown, hands[h])
         objects = {o: {"grasps": int((m & (obj == o)).sum()),
                        "stable": int((m & (obj == o) & stable).sum())}
@@ -78,7 +79,8 @@ def dataset_card(table: pa.Table, origin: np.ndarray, hands: dict[str, dict[str,
             "synthesised": {"grasps": int((m & ~grown).sum()),
                             "stable": int((m & ~grown & stable).sum()),
                             "yield_pct": _rate(int((m & ~grown & stable).sum()),
-                                               int((m & ~grown).sum()))},
+                                               int((m & ~grown).sum())),
+                            "diversity_rad": _finite(s_rad)},
             "grown": {"grasps": int((m & grown).sum()), "stable": int((m & grown & stable).sum()),
                       "yield_pct": _rate(int((m & grown & stable).sum()), int((m & grown).sum())),
                       "diversity_rad": _finite(g_rad)},
