@@ -124,8 +124,7 @@ stages:
       - augment.synthesis
     outs:
       - artifacts/augment/grasps.parquet
-      - artifacts/augment/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
-          cache: false
+      - artifacts/augment/grasps.cost.json   # CPU/wall time of the run (not in the parquet)
 
   # A killed run resumes: finished work units stay in artifacts/filter/.grasps.parquet.parts/
   # (not a DVC output) until the output is written. filter.workers and filter.executor (local
@@ -160,8 +159,7 @@ stages:
       - filter.protocol
     outs:
       - artifacts/filter/grasps.parquet
-      - artifacts/filter/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
-          cache: false
+      - artifacts/filter/grasps.cost.json   # CPU/wall time of the run (not in the parquet)
 
   # MultiDex-style growth: every stable grasp of the filter output perturbed grow.copies times
   # and re-optimised (the augment library, from seeds); resumable like augment
@@ -190,8 +188,7 @@ stages:
       - grow
     outs:
       - artifacts/grow/grasps.parquet
-      - artifacts/grow/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
-          cache: false
+      - artifacts/grow/grasps.cost.json   # CPU/wall time of the run (not in the parquet)
 
   # The grown grasps through the same stability test as the filter stage.
   filter-grow:
@@ -223,8 +220,7 @@ stages:
       - filter.protocol
     outs:
       - artifacts/filter_grow/grasps.parquet
-      - artifacts/filter_grow/grasps.cost.json:   # CPU/wall time of the run (not in the parquet)
-          cache: false
+      - artifacts/filter_grow/grasps.cost.json   # CPU/wall time of the run (not in the parquet)
 
   # The dataset card: what the filtered dataset holds (report section; users read it first).
   card:
