@@ -100,3 +100,27 @@ def test_code_deps_name_existing_paths():
 def test_dvcignore_keeps_bytecode_out_of_the_deps():
     lines = (ROOT / ".dvcignore").read_text().split()
     assert {"__pycache__/", "*.pyc"} <= set(lines)
+
+
+def _outputs() -> list[tuple[str, str, dict]]:
+    """(stage, path, flags) of every out, metric and plot a stage declares."""
+    stages = yaml.safe_load((ROOT / "dvc.yaml").read_text())["stages"]
+    rows = []
+    for name, st in stages.items():
+        for key in ("outs", "metrics", "plots"):
+            for o in st.get(key, []):
+                path, flags = (o, {}) if isinstance(o, str) else next(iter(o.items()))
+                rows.append((name, path, flags or {}))
+    return rows
+
+
+def test_every_output_is_cached_and_ignored_by_git():
+    """A ``dvc repro`` leaves ``git status`` clean: each output is in DVC's cache (a
+    ``cache: false`` output is meant to be committed to git) and listed in the ``.gitignore``
+    DVC keeps beside it, which the repository tracks (a fresh clone has it before any run)."""
+    for stage, path, flags in _outputs():
+        assert flags.get("cache", True), f"{stage}: {path} is cache: false"
+        p = ROOT / path
+        ignore = p.parent / ".gitignore"
+        assert ignore.is_file(), f"{stage}: no {ignore.relative_to(ROOT)} (run dvc repro, commit it)"
+        assert f"/{p.name}" in ignore.read_text().split(), f"{stage}: {path} not in {ignore}"
