@@ -19,6 +19,18 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
+def _success_png(fig, ax, title: str, *, xlabel: str | None = None, legend_size: int = 8) -> bytes:
+    """The report's success-% axes finished alike (0-100 %, legend, title, open frame) → PNG."""
+    if xlabel is not None:
+        ax.set_xlabel(xlabel)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(frameon=False, fontsize=legend_size)
+    ax.set_title(title, fontsize=10)
+    ax.spines[["top", "right"]].set_visible(False)
+    return _png(fig)
+
+
 def _plt():
     import matplotlib
 
@@ -47,12 +59,7 @@ def success_per_hand(hands: list[str], model: list[float], free: list[bool],
         ax.bar(x + (k - (len(series) - 1) / 2) * w, np.nan_to_num(np.asarray(vals, float)), w,
                color=colors, label=name, edgecolor="white")
     ax.set_xticks(x, [h + (" *" if f else "") for h, f in zip(hands, free)], rotation=15)
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
-    ax.legend(frameon=False, fontsize=8)
-    ax.set_title("Success on held-out objects (* annotation-free, green)", fontsize=10)
-    ax.spines[["top", "right"]].set_visible(False)
-    return _png(fig)
+    return _success_png(fig, ax, "Success on held-out objects (* annotation-free, green)")
 
 
 def guidance_curve(scales: list[float], per_hand: dict[str, list[float]],
@@ -64,13 +71,8 @@ def guidance_curve(scales: list[float], per_hand: dict[str, list[float]],
     for h, vals in per_hand.items():
         ax.plot(scales, vals, marker="o", color=GREEN if free.get(h) else next(palette, None),
                 label=h + (" *" if free.get(h) else ""))
-    ax.set_xlabel("guidance scale s")
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
-    ax.legend(frameon=False, fontsize=7)
-    ax.set_title("Guidance sweep (Table 3b)", fontsize=10)
-    ax.spines[["top", "right"]].set_visible(False)
-    return _png(fig)
+    return _success_png(fig, ax, "Guidance sweep (Table 3b)", xlabel="guidance scale s",
+                        legend_size=7)
 
 
 def success_time_curve(points: list[dict]) -> bytes:
@@ -96,13 +98,8 @@ def success_time_curve(points: list[dict]) -> bytes:
             ax.annotate(str(p["steps"]), (p["seconds_per_grasp"], p["success_rate"]),
                         textcoords="offset points", xytext=(4, 4), fontsize=7)
     ax.set_xscale("log")
-    ax.set_xlabel("seconds per grasp (wall clock, the evaluation's cores)")
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
-    ax.legend(frameon=False, fontsize=8)
-    ax.set_title("Success against time per grasp (labels: optimiser steps)", fontsize=10)
-    ax.spines[["top", "right"]].set_visible(False)
-    return _png(fig)
+    return _success_png(fig, ax, "Success against time per grasp (labels: optimiser steps)",
+                        xlabel="seconds per grasp (wall clock, the evaluation's cores)")
 
 
 def card_histograms(card: dict) -> bytes:
@@ -137,13 +134,7 @@ def scaling_curve(rows: list[dict]) -> bytes:
         ax.plot([r["steps"] for r in rr], [r["success_rate"] for r in rr], marker="o",
                 label=f"{rr[0]['gt_grasps']} GT grasps")
     ax.set_xscale("log")
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
-    ax.legend(frameon=False, fontsize=8)
-    ax.set_title("Learning curve (bench/somo.py scaling)", fontsize=10)
-    ax.spines[["top", "right"]].set_visible(False)
-    return _png(fig)
+    return _success_png(fig, ax, "Learning curve (bench/somo.py scaling)", xlabel="training steps")
 
 
 def loss_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
