@@ -120,8 +120,11 @@ stages:
       - augment.out
       - augment.per_object
       - augment.copies
+      - augment.objects
       - augment.device
       - augment.synthesis
+      - train.split_file
+      - train.eval_objects
     outs:
       - artifacts/augment/grasps.parquet
       - artifacts/augment/grasps.cost.json   # CPU/wall time of the run (not in the parquet)

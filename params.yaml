@@ -48,6 +48,7 @@ augment:
   out: artifacts/augment/grasps.parquet    # synthesised grasps (input of `filter`)
   per_object: 16               # grasps per (hand, object) from scratch (default data: 4 hands x 22 objects = 1,408); grow adds more
   copies: 4                    # --from: perturbed copies per stable seed grasp
+  objects: all                 # all | training: every object but the evaluation objects (train.eval_objects / train.split_file)
   device: auto                 # auto (CUDA when present) | cpu | cuda
   workers: 0                   # processes (one pair each at a time); 0 = every core; CUDA: 1
   executor: local              # local (worker processes) | ray (Ray tasks, one per pair: pip install -e ".[ray]"; --address); same output either way

@@ -1,7 +1,8 @@
 """``somo-data augment``: the ``augment`` DVC stage — grasps made by optimisation, for any hand.
 
 From scratch (default): ``augment.per_object`` grasps of every hand in the hands store (or
-``--hand``) on every object of the objects store (or ``--object``), synthesised by
+``--hand``) on every object of the objects store (``augment.objects: all``; ``training``: all
+but the evaluation objects of ``train.eval_objects``; or ``--object``), synthesised by
 :func:`pipeline.synthesis.optimize.synthesize` (DexGraspNet/DFC energy, automatic contact
 candidates; parameters ``augment.synthesis`` in ``params.yaml``). From seeds (``--from FILE``):
 MultiDex-style growth — ``--copies`` perturbed, re-optimised copies of each seed grasp (the
@@ -145,7 +146,9 @@ def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_obje
         if n_per < 1:
             raise ParamsError(f"--per-object must be >= 1, got {n_per}",
                               fix="pass a positive --per-object")
-        jobs = [(h, o, None) for h in hand or hand_names for o in object_id or object_names]
+        if object_id is None:
+            object_names = _objects_of_choice(params, root, object_names)
+        jobs = [(h, o, None) for h in hand or hand_names for o in object_names]
         fmt, label = "synth", f"{n_per} per (hand, object)"
 
     total = sum((copies_by_hand or {}).get(j[0], n_per) * len(j[2][1]) if j[2] is not None
@@ -268,3 +271,23 @@ def grow(seeds: Annotated[Path | None, typer.Option(
     run_augment(hand=None, object_id=None, per_object=None, from_file=src, copies=m, out=dst,
                 seed=None, workers=workers, device=None, executor=executor, address=address,
                 copies_by_hand=per_hand)
+
+
+def _objects_of_choice(params: dict, root: Path, object_names: list[str]) -> list[str]:
+    """The objects ``augment.objects`` names: ``all`` (every object of the store) or
+    ``training`` (every object but the evaluation objects of ``train.eval_objects`` /
+    ``train.split_file``, whose grasps no model trains on)."""
+    from pipeline.core.params import string_list
+    from pipeline.grasps.splits import split_objects
+
+    choice = param(params, "augment.objects", str, root=root)
+    if choice == "all":
+        return object_names
+    if choice != "training":
+        raise ParamsError(f"augment.objects must be 'all' or 'training', got {choice!r}",
+                          fix="set augment.objects: all | training in params.yaml")
+    split_s = param(params, "train.split_file", str, root=root)
+    split = split_objects(object_names,
+                          eval_objects=string_list(params, "train.eval_objects", root=root),
+                          split_file=root / split_s if split_s else None)
+    return list(split.train)

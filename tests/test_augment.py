@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import yaml
 from cli import assert_ok as _ok
 from cli import assert_one_error, run
 from processes import children, cli_process, wait_gone
@@ -130,3 +131,24 @@ def test_bad_inputs(in_project, tmp_path):
     line = assert_one_error(run("augment", "--per-object", "0"), "per-object")
     missing = tmp_path / "nope.parquet"
     assert_one_error(run("augment", "--from", str(missing)), missing.name)
+
+
+def test_training_objects_leave_out_the_evaluation_objects(in_project):
+    params = in_project / "params.yaml"
+    text = params.read_text()
+    cfg = yaml.safe_load(text)
+    cfg["train"]["eval_objects"] = ["somo+sphere_8cm"]
+    try:
+        cfg["augment"]["objects"] = "training"
+        params.write_text(yaml.safe_dump(cfg))
+        _ok(run("augment", "--hand", "gen_three_finger", "--per-object", "2",
+                "--out", "train_only.parquet"))
+        t = pq.read_table(in_project / "train_only.parquet")
+        assert t.column("object").to_pylist() == ["somo+box_8cm"] * 2
+        cfg["augment"]["objects"] = "some"
+        params.write_text(yaml.safe_dump(cfg))
+        assert_one_error(run("augment", "--per-object", "2", "--out", "x.parquet"),
+                         "augment.objects")
+        assert not (in_project / "x.parquet").exists()
+    finally:
+        params.write_text(text)
