@@ -251,6 +251,32 @@ def test_synthesis_is_deterministic_for_a_seed(stores):
     assert not np.allclose(a.root_pose, c.root_pose)
 
 
+def test_starts_per_grasp_keeps_the_lowest_energy_of_the_same_starts(stores):
+    """k starts per grasp = the same n·k starts as a plain run of n·k grasps (one generator,
+    same batches), of which the n lowest-energy ones are returned, in their order."""
+    sh, kin = _hand(stores, "gen_parallel_jaw")
+    cfg = dataclasses.replace(FAST, n_steps=10, batch_size=4)
+    plain = synthesize(kin, sh, _box(stores), 12, cfg, seed=5)
+    done: list[int] = []
+    best = synthesize(kin, sh, _box(stores), 4, dataclasses.replace(cfg, starts_per_grasp=3),
+                      seed=5, progress=done.append)
+    _check_result(best, kin, 4)
+    assert done == [1, 2, 4]                       # kept-grasp equivalents after each batch
+    keep = np.sort(np.argsort(plain.energy["total"], kind="stable")[:4])
+    np.testing.assert_array_equal(best.root_pose, plain.root_pose[keep])
+    np.testing.assert_array_equal(best.q, plain.q[keep])
+    np.testing.assert_array_equal(best.contact_index, plain.contact_index[keep])
+    for k in plain.energy:
+        np.testing.assert_array_equal(best.energy[k], plain.energy[k][keep])
+        np.testing.assert_array_equal(best.init_energy[k], plain.init_energy[k][keep])
+    assert best.energy["total"].max() <= np.sort(plain.energy["total"])[3]
+    one = synthesize(kin, sh, _box(stores), 12, dataclasses.replace(cfg, starts_per_grasp=1),
+                     seed=5)
+    np.testing.assert_array_equal(one.root_pose, plain.root_pose)   # 1 = the plain run
+    with pytest.raises(InputError, match="starts_per_grasp"):
+        synthesize(kin, sh, _box(stores), 4, dataclasses.replace(cfg, starts_per_grasp=0))
+
+
 def test_synthesis_on_a_hand_never_seen(stores):
     sh, kin = _hand(stores, "unseen_hand")
     assert kin.spec.n_joints == 15          # 2 fingers × (abduction + 4 flexion), thumb 1 + 4

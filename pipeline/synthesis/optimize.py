@@ -17,6 +17,10 @@ through ``p`` at the fingertips' depth in front of the palm plus ``U(init_distan
 init_distance_high)`` m, so the fingertips start just off the hull. Joints: ``q_open + α
 (q_closed − q_open)``, ``α ~ U(init_alpha_low, init_alpha_high)`` per grasp, plus Gaussian noise
 ``init_joint_sigma · range``, clipped to the limits. Contacts: uniform within each slot.
+With ``starts_per_grasp = k`` each grasp asked for is the best (lowest total energy) of ``k``
+optimised starts: the final energy predicts the stability test (measured on the default data:
+the lowest-energy quarter of each pair's grasps is stable 1.1–2.1× as often as all of them), and
+an optimiser batch of ``k·n`` costs far less than ``k`` batches of ``n``.
 
 **Optimiser** (DexGraspNet's annealing, shortened to a few hundred steps): each step computes FK
 once and the energy with its gradient, then
@@ -112,6 +116,8 @@ class SynthesisConfig:
     init_alpha_low: float = 0.1       # open → closed blend of the joints
     init_alpha_high: float = 0.4
     init_joint_sigma: float = 0.1     # joint noise, fraction of the range
+    starts_per_grasp: int = 1         # from scratch: optimise n x this many starts, keep the n of
+                                      # lowest total energy (1: every start is a grasp)
     # contact candidates and hand point sets (pipeline.synthesis.contact_candidates.hand_geometry)
     contacts_min: int = 4
     contacts_max: int = 12
@@ -147,7 +153,8 @@ class SynthesisConfig:
             v = getattr(self, f.name)
             if isinstance(v, str):
                 continue
-            if v < 0 or (f.name in ("batch_size", "n_contacts", "n_steps") and v < 1):
+            if v < 0 or (f.name in ("batch_size", "n_contacts", "n_steps", "starts_per_grasp")
+                         and v < 1):
                 raise InputError(f"synthesis config {f.name} = {v} is out of range",
                                  fix="use a positive value (counts ≥ 1)")
         if self.init_alpha_low > self.init_alpha_high or \
@@ -530,7 +537,8 @@ def synthesize(kin: HandKinematics, hand, obj, n: int, config: SynthesisConfig =
         kin: the hand's kinematics (rebuilt in float32 on ``device`` if needed).
         hand: a :class:`~pipeline.hands.store.StoredHand` or its ``arrays`` mapping.
         obj: a :class:`~pipeline.objects.store.StoredObject` or an :class:`ObjectTarget`.
-        n: number of grasps; optimised ``config.batch_size`` at a time.
+        n: number of grasps; ``n · config.starts_per_grasp`` starts are optimised,
+            ``config.batch_size`` at a time, and the ``n`` of lowest total energy kept.
         seed: seeds the one generator all randomness comes from.
         device: "cpu", "cuda" or None (kin's device).
         progress: called with the number of grasps done after each batch.
@@ -542,14 +550,28 @@ def synthesize(kin: HandKinematics, hand, obj, n: int, config: SynthesisConfig =
         raise InputError(f"n = {n}: need at least one grasp", fix="ask for n ≥ 1")
     kin, geom, target = _prepare(kin, hand, obj, config, device)
     gen = torch.Generator().manual_seed(int(seed))
+    starts = int(config.starts_per_grasp)
+    total = n * starts
     parts = []
-    for start in range(0, n, config.batch_size):
-        b = min(config.batch_size, n - start)
+    for start in range(0, total, config.batch_size):
+        b = min(config.batch_size, total - start)
         x0 = initial_state(kin, geom, target, b, config, gen)
         parts.append(optimise(kin, geom, target, x0, config, gen))
         if progress is not None:
-            progress(start + b)
-    return _result(kin, parts, np.full(n, -1, dtype=np.int64))
+            progress((start + b) // starts)
+    result = _result(kin, parts, np.full(total, -1, dtype=np.int64))
+    return lowest_energy(result, n) if starts > 1 else result
+
+
+def lowest_energy(result: SynthesisResult, n: int) -> SynthesisResult:
+    """The ``n`` grasps of ``result`` with the lowest total energy (NaN last, ties by index), in
+    their original order: DexGraspNet-style ranking of many optimised starts."""
+    order = np.argsort(result.energy["total"], kind="stable")[:n]
+    keep = np.sort(order)
+    return SynthesisResult(result.root_pose[keep], result.q[keep],
+                           {k: v[keep] for k, v in result.energy.items()},
+                           {k: v[keep] for k, v in result.init_energy.items()},
+                           result.contact_index[keep], result.seed_index[keep])
 
 
 def nearest_contacts(kin: HandKinematics, geom: HandGeometry, target: ObjectTarget,
