@@ -146,9 +146,8 @@ def run_augment(*, hand: list[str] | None, object_id: list[str] | None, per_obje
         if n_per < 1:
             raise ParamsError(f"--per-object must be >= 1, got {n_per}",
                               fix="pass a positive --per-object")
-        if object_id is None:
-            object_names = _objects_of_choice(params, root, object_names)
-        jobs = [(h, o, None) for h in hand or hand_names for o in object_names]
+        chosen = object_id or _objects_of_choice(params, root, object_names)
+        jobs = [(h, o, None) for h in hand or hand_names for o in chosen]
         fmt, label = "synth", f"{n_per} per (hand, object)"
 
     total = sum((copies_by_hand or {}).get(j[0], n_per) * len(j[2][1]) if j[2] is not None
