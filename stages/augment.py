@@ -43,7 +43,14 @@ from pipeline.core.executors import (
 )
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.provenance import package_version
-from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
+from stages.common import (
+    context,
+    echo,
+    object_split,
+    reports_errors,
+    stderr_is_tty,
+    user_path,
+)
 
 if TYPE_CHECKING:
     from pipeline.synthesis.pairs import PairResult
@@ -276,8 +283,6 @@ def _objects_of_choice(params: dict, root: Path, object_names: list[str]) -> lis
     """The objects ``augment.objects`` names: ``all`` (every object of the store) or
     ``training`` (every object but the evaluation objects of ``train.eval_objects`` /
     ``train.split_file``, whose grasps no model trains on)."""
-    from pipeline.core.params import string_list
-    from pipeline.grasps.splits import split_objects
 
     choice = param(params, "augment.objects", str, root=root)
     if choice == "all":
@@ -285,8 +290,4 @@ def _objects_of_choice(params: dict, root: Path, object_names: list[str]) -> lis
     if choice != "training":
         raise ParamsError(f"augment.objects must be 'all' or 'training', got {choice!r}",
                           fix="set augment.objects: all | training in params.yaml")
-    split_s = param(params, "train.split_file", str, root=root)
-    split = split_objects(object_names,
-                          eval_objects=string_list(params, "train.eval_objects", root=root),
-                          split_file=root / split_s if split_s else None)
-    return list(split.train)
+    return list(object_split(params, root, object_names).train)

@@ -33,7 +33,7 @@ from pipeline.core.params import (
     string_list,
 )
 from pipeline.core.paths import relative_to_root
-from stages.common import context, echo, reports_errors, user_path
+from stages.common import context, echo, object_split, reports_errors, user_path
 
 if TYPE_CHECKING:
     from pipeline.hands.variants import VariantEdits
@@ -96,7 +96,6 @@ def design(
         study_priors,
         write_variants,
     )
-    from pipeline.grasps.splits import split_objects
     from pipeline.hands.ik import IKConfig
     from pipeline.hands.model import load_hand
     from pipeline.hands.prior import PriorConfig
@@ -180,10 +179,7 @@ def design(
     if prior_hands is not None:
         prior_hands = list(dict.fromkeys(prior_hands + list(study)))
     grasps = grasp_files(params, "train.grasps", root)
-    split_s = param(params, "train.split_file", str, root=root)
-    split = split_objects(open_objects_store(objects_store),
-                          eval_objects=string_list(params, "train.eval_objects", root=root),
-                          split_file=root / split_s if split_s else None)
+    split = object_split(params, root, open_objects_store(objects_store))
     cfg = config_from_params(TrainConfig, params, "train.config", root=root,
                              overrides={"seed": seed, "steps": steps_})
     tuned = fine_tune(init, grasps=grasps,

@@ -28,10 +28,11 @@ import typer
 from pipeline.core.atomic import atomic_path
 from pipeline.core.devices import pick_device
 from pipeline.core.errors import ParamsError
-from pipeline.core.params import config_from_params, param, resolve_path, string_list
+from pipeline.core.params import config_from_params, param, resolve_path
 from stages.common import (
     context,
     echo,
+    object_split,
     reports_errors,
     stderr_is_tty,
     user_path,
@@ -69,7 +70,6 @@ def pretrain_cmd(
     import torch
     from tqdm import tqdm
 
-    from pipeline.grasps.splits import split_objects
     from pipeline.objects.store import open_objects_store, read_object
     from pipeline.shape.checkpoint import save_checkpoint
     from pipeline.shape.corpus import (
@@ -101,10 +101,7 @@ def pretrain_cmd(
     progress = stderr_is_tty()
     # the evaluation objects (and their near-duplicates) never enter the corpus
     objects_store = param(params, "objects.store", Path, root=root)
-    split_s = param(params, "train.split_file", str, root=root)
-    split = split_objects(open_objects_store(objects_store),
-                          eval_objects=string_list(params, "train.eval_objects", root=root),
-                          split_file=root / split_s if split_s else None)
+    split = object_split(params, root, open_objects_store(objects_store))
     held_out = {o: read_object(objects_store, o).mesh() for o in split.evaluate}
 
     t0 = time.perf_counter()
