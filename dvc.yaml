@@ -112,6 +112,7 @@ stages:
       - pipeline/synthesis
       - schemas
       - stages/common.py
+      - stages/split.py
       - stages/augment.py
     params:
       - seed
@@ -183,6 +184,7 @@ stages:
       - schemas
       - stages/augment.py
       - stages/common.py
+      - stages/split.py
     params:
       - seed
       - hands.store
@@ -292,6 +294,7 @@ stages:
       - schemas/grasps.py
       - schemas/objects.py
       - stages/common.py
+      - stages/split.py
       - stages/encoder.py
     params:
       - seed
@@ -350,6 +353,7 @@ stages:
       - pipeline/store
       - schemas
       - stages/common.py
+      - stages/split.py
       - stages/train.py
     params:
       - seed
@@ -386,6 +390,7 @@ stages:
       - pipeline/store
       - schemas
       - stages/common.py
+      - stages/split.py
       - stages/train.py
     params:
       - seed

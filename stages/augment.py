@@ -46,11 +46,11 @@ from pipeline.core.provenance import package_version
 from stages.common import (
     context,
     echo,
-    object_split,
     reports_errors,
     stderr_is_tty,
     user_path,
 )
+from stages.split import object_split
 
 if TYPE_CHECKING:
     from pipeline.synthesis.pairs import PairResult

@@ -60,15 +60,3 @@ def stderr_is_tty() -> bool:
     return sys.stderr.isatty()
 
 
-
-def object_split(params: dict[str, Any], root: Path, object_ids: list[str]):
-    """The training / evaluation objects among ``object_ids``: ``train.split_file`` when set,
-    else every object but ``train.eval_objects``
-    (:func:`pipeline.grasps.splits.split_objects`; unknown ids are an InputError)."""
-    from pipeline.core.params import param, string_list
-    from pipeline.grasps.splits import split_objects
-
-    split_s = param(params, "train.split_file", str, root=root)
-    return split_objects(object_ids,
-                         eval_objects=string_list(params, "train.eval_objects", root=root),
-                         split_file=root / split_s if split_s else None)

@@ -33,7 +33,8 @@ from pipeline.core.params import (
     string_list,
 )
 from pipeline.core.paths import relative_to_root
-from stages.common import context, echo, object_split, reports_errors, user_path
+from stages.common import context, echo, reports_errors, user_path
+from stages.split import object_split
 
 if TYPE_CHECKING:
     from pipeline.hands.variants import VariantEdits

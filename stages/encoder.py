@@ -32,11 +32,11 @@ from pipeline.core.params import config_from_params, param, resolve_path
 from stages.common import (
     context,
     echo,
-    object_split,
     reports_errors,
     stderr_is_tty,
     user_path,
 )
+from stages.split import object_split
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="The frozen shape encoder: pretrain it locally, or load TripoSG's.")

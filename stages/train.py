@@ -25,12 +25,12 @@ from pipeline.core.paths import relative_to_root
 from stages.common import (
     context,
     echo,
-    object_split,
     reports_errors,
     stderr_is_tty,
     user_path,
     warn,
 )
+from stages.split import object_split
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
 
