@@ -112,7 +112,6 @@ stages:
       - pipeline/synthesis
       - schemas
       - stages/common.py
-      - stages/split.py
       - stages/augment.py
     params:
       - seed
@@ -184,7 +183,6 @@ stages:
       - schemas
       - stages/augment.py
       - stages/common.py
-      - stages/split.py
     params:
       - seed
       - hands.store
@@ -294,7 +292,6 @@ stages:
       - schemas/grasps.py
       - schemas/objects.py
       - stages/common.py
-      - stages/split.py
       - stages/encoder.py
     params:
       - seed
@@ -353,7 +350,6 @@ stages:
       - pipeline/store
       - schemas
       - stages/common.py
-      - stages/split.py
       - stages/train.py
     params:
       - seed
@@ -390,7 +386,6 @@ stages:
       - pipeline/store
       - schemas
       - stages/common.py
-      - stages/split.py
       - stages/train.py
     params:
       - seed

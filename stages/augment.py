@@ -50,7 +50,6 @@ from stages.common import (
     stderr_is_tty,
     user_path,
 )
-from stages.split import object_split
 
 if TYPE_CHECKING:
     from pipeline.synthesis.pairs import PairResult
@@ -290,4 +289,5 @@ def _objects_of_choice(params: dict, root: Path, object_names: list[str]) -> lis
     if choice != "training":
         raise ParamsError(f"augment.objects must be 'all' or 'training', got {choice!r}",
                           fix="set augment.objects: all | training in params.yaml")
-    return list(object_split(params, root, object_names).train)
+    from pipeline.grasps.splits import split_of_params
+    return list(split_of_params(params, root, object_names).train)

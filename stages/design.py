@@ -34,7 +34,6 @@ from pipeline.core.params import (
 )
 from pipeline.core.paths import relative_to_root
 from stages.common import context, echo, reports_errors, user_path
-from stages.split import object_split
 
 if TYPE_CHECKING:
     from pipeline.hands.variants import VariantEdits
@@ -180,7 +179,8 @@ def design(
     if prior_hands is not None:
         prior_hands = list(dict.fromkeys(prior_hands + list(study)))
     grasps = grasp_files(params, "train.grasps", root)
-    split = object_split(params, root, open_objects_store(objects_store))
+    from pipeline.grasps.splits import split_of_params
+    split = split_of_params(params, root, open_objects_store(objects_store))
     cfg = config_from_params(TrainConfig, params, "train.config", root=root,
                              overrides={"seed": seed, "steps": steps_})
     tuned = fine_tune(init, grasps=grasps,

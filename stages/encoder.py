@@ -36,7 +36,6 @@ from stages.common import (
     stderr_is_tty,
     user_path,
 )
-from stages.split import object_split
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="The frozen shape encoder: pretrain it locally, or load TripoSG's.")
@@ -101,7 +100,8 @@ def pretrain_cmd(
     progress = stderr_is_tty()
     # the evaluation objects (and their near-duplicates) never enter the corpus
     objects_store = param(params, "objects.store", Path, root=root)
-    split = object_split(params, root, open_objects_store(objects_store))
+    from pipeline.grasps.splits import split_of_params
+    split = split_of_params(params, root, open_objects_store(objects_store))
     held_out = {o: read_object(objects_store, o).mesh() for o in split.evaluate}
 
     t0 = time.perf_counter()

@@ -30,7 +30,6 @@ from stages.common import (
     user_path,
     warn,
 )
-from stages.split import object_split
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
 
@@ -85,7 +84,8 @@ def train_model(
     dst = out_d / MODEL_FILE
     gt_files = [user_path(g, root) for g in grasps] if grasps else \
         grasp_files(params, "train.grasps", root)
-    split = object_split(params, root, open_objects_store(objects_store))
+    from pipeline.grasps.splits import split_of_params
+    split = split_of_params(params, root, open_objects_store(objects_store))
     split_s = param(params, "train.split_file", str, root=root)
     check_split_shapes(split, objects_store,
                        where=root / split_s if split_s else root / "params.yaml")

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.core.errors import InputError
+from pipeline.core.params import param, string_list
 from schemas.grasps import SPLITS
 
 
@@ -68,3 +69,12 @@ def split_objects(object_ids: list[str], *, eval_objects: list[str] | None = Non
                              fix="list object ids of artifacts/objects.parquet")
         train = [o for o in object_ids if o not in set(ev)]
     return ObjectSplit(tuple(train), tuple(ev))
+
+
+def split_of_params(params: dict, root: Path, object_ids: list[str]) -> ObjectSplit:
+    """The split ``params.yaml`` gives for ``object_ids``: ``train.split_file`` (relative to
+    the project ``root``) when set, else every object but ``train.eval_objects``."""
+    split_s = param(params, "train.split_file", str, root=root)
+    return split_objects(object_ids,
+                         eval_objects=string_list(params, "train.eval_objects", root=root),
+                         split_file=root / split_s if split_s else None)
