@@ -59,4 +59,3 @@ def warn(msg: str) -> None:
 def stderr_is_tty() -> bool:
     return sys.stderr.isatty()
 
-
