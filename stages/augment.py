@@ -43,13 +43,7 @@ from pipeline.core.executors import (
 )
 from pipeline.core.params import config_from_params, option_or_param, param
 from pipeline.core.provenance import package_version
-from stages.common import (
-    context,
-    echo,
-    reports_errors,
-    stderr_is_tty,
-    user_path,
-)
+from stages.common import context, echo, reports_errors, stderr_is_tty, user_path
 
 if TYPE_CHECKING:
     from pipeline.synthesis.pairs import PairResult
@@ -282,7 +276,6 @@ def _objects_of_choice(params: dict, root: Path, object_names: list[str]) -> lis
     """The objects ``augment.objects`` names: ``all`` (every object of the store) or
     ``training`` (every object but the evaluation objects of ``train.eval_objects`` /
     ``train.split_file``, whose grasps no model trains on)."""
-
     choice = param(params, "augment.objects", str, root=root)
     if choice == "all":
         return object_names

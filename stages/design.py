@@ -96,6 +96,7 @@ def design(
         study_priors,
         write_variants,
     )
+    from pipeline.grasps.splits import split_of_params
     from pipeline.hands.ik import IKConfig
     from pipeline.hands.model import load_hand
     from pipeline.hands.prior import PriorConfig
@@ -179,7 +180,6 @@ def design(
     if prior_hands is not None:
         prior_hands = list(dict.fromkeys(prior_hands + list(study)))
     grasps = grasp_files(params, "train.grasps", root)
-    from pipeline.grasps.splits import split_of_params
     split = split_of_params(params, root, open_objects_store(objects_store))
     cfg = config_from_params(TrainConfig, params, "train.config", root=root,
                              overrides={"seed": seed, "steps": steps_})

@@ -69,6 +69,7 @@ def pretrain_cmd(
     import torch
     from tqdm import tqdm
 
+    from pipeline.grasps.splits import split_of_params
     from pipeline.objects.store import open_objects_store, read_object
     from pipeline.shape.checkpoint import save_checkpoint
     from pipeline.shape.corpus import (
@@ -100,7 +101,6 @@ def pretrain_cmd(
     progress = stderr_is_tty()
     # the evaluation objects (and their near-duplicates) never enter the corpus
     objects_store = param(params, "objects.store", Path, root=root)
-    from pipeline.grasps.splits import split_of_params
     split = split_of_params(params, root, open_objects_store(objects_store))
     held_out = {o: read_object(objects_store, o).mesh() for o in split.evaluate}
 

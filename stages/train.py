@@ -22,14 +22,7 @@ from pipeline.core.devices import pick_device
 from pipeline.core.errors import InputError, ParamsError
 from pipeline.core.params import config_from_params, grasp_files, param, string_list
 from pipeline.core.paths import relative_to_root
-from stages.common import (
-    context,
-    echo,
-    reports_errors,
-    stderr_is_tty,
-    user_path,
-    warn,
-)
+from stages.common import context, echo, reports_errors, stderr_is_tty, user_path, warn
 
 MODEL_FILE, LOSSES_FILE, METRICS_FILE = "model.safetensors", "losses.tsv", "metrics.json"
 
@@ -56,6 +49,7 @@ def train_model(
     import torch
     from tqdm import tqdm
 
+    from pipeline.grasps.splits import split_of_params
     from pipeline.objects.store import open_objects_store
     from pipeline.somo.checkpoint import check_compatible, load_model, save_model
     from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
@@ -84,7 +78,6 @@ def train_model(
     dst = out_d / MODEL_FILE
     gt_files = [user_path(g, root) for g in grasps] if grasps else \
         grasp_files(params, "train.grasps", root)
-    from pipeline.grasps.splits import split_of_params
     split = split_of_params(params, root, open_objects_store(objects_store))
     split_s = param(params, "train.split_file", str, root=root)
     check_split_shapes(split, objects_store,
