@@ -11,6 +11,7 @@ command, so the rest of the command line never loads it.
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 from typing import Annotated
@@ -31,6 +32,19 @@ def _server_module():
         raise InputError("the viewer needs viser, which is not installed",
                          fix='pip install -e ".[view]"') from None
     return server
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _stop_on_signals() -> None:
+    """Ctrl-C (SIGINT) and SIGTERM raise KeyboardInterrupt from here on. Both are (re)installed
+    and unblocked: a process started with SIGINT ignored or blocked (a background job of a
+    non-interactive shell, a child of a process that blocks it) would otherwise serve forever."""
+    signal.signal(signal.SIGINT, _interrupt)
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 @reports_errors
@@ -108,8 +122,9 @@ def view(grasps: Annotated[Path | None, typer.Argument(
                                  penetration_tolerance=penetration_mm * 1e-3),
             host=host, port=port, hand=hand, object_id=object_id, start=index)
         what = f"{len(records)} grasps of {path}"
-    echo(f"view: {what} → {viewer.url}  (Ctrl-C to stop)")
     try:
+        _stop_on_signals()
+        echo(f"view: {what} → {viewer.url}  (Ctrl-C to stop)")
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:

@@ -342,10 +342,25 @@ def test_without_viser_the_command_says_how_to_install_it(project, monkeypatch):
     assert 'pip install -e ".[view]"' in line
 
 
+# What a background job of a non-interactive shell, or the child of a process that blocks SIGINT,
+# inherits through exec: SIGINT ignored and blocked. The viewer must still stop on Ctrl-C.
+_EXEC_WITH_SIGINT_IGNORED_AND_BLOCKED = (
+    "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+    "signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}); "
+    "os.execv(sys.executable, [sys.executable, '-c', 'from stages.cli import main; main()', "
+    "*sys.argv[1:]])")
+
+
+def _signal_state(pid: int) -> str:
+    text = Path(f"/proc/{pid}/status").read_text() if Path(f"/proc/{pid}/status").exists() else ""
+    return " ".join(line for line in text.splitlines() if line.startswith(("SigBlk", "SigIgn")))
+
+
 def test_view_prints_its_url_serves_and_stops_on_ctrl_c(project):
     root = project["root"]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "SOMO_ROOT": str(root)}
-    p = subprocess.Popen([sys.executable, "-c", "from stages.cli import main; main()", "view",
+    env = {**os.environ, "PYTHONPATH": str(REPO), "SOMO_ROOT": str(root),
+           "PYTHONFAULTHANDLER": "1"}       # a hang below is diagnosed by SIGABRT's tracebacks
+    p = subprocess.Popen([sys.executable, "-c", _EXEC_WITH_SIGINT_IGNORED_AND_BLOCKED, "view",
                           str(project["somo+filter"]), "--port", "0"], cwd=root, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -355,8 +370,15 @@ def test_view_prints_its_url_serves_and_stops_on_ctrl_c(project):
         assert "grasps of" in line and "Ctrl-C" in line
         page = urllib.request.urlopen(m.group(1), timeout=30).read().decode()
         assert "<html" in page.lower()
+        state = _signal_state(p.pid)
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=60)
+        try:
+            out, err = p.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGABRT)           # faulthandler: every thread's traceback
+            out, err = p.communicate(timeout=30)
+            pytest.fail(f"no exit 60 s after SIGINT ({state}); stdout {out[-500:]!r}; "
+                        f"stderr {err[-4000:]}")
     finally:
         if p.poll() is None:
             p.kill()
