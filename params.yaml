@@ -155,7 +155,7 @@ train:                         # SOMO's denoiser (pipeline/somo/): GT path + mor
   preset: cpu                  # cpu | paper (8 layers, d = 384; pipeline/somo/config.py)
   overrides: {}                # DenoiserConfig fields replacing the preset's
   device: auto                 # auto (CUDA when present) | cpu | cuda
-  diffusion: {}                # DiffusionConfig overrides (default: 1000 linear β in [1e-4, 0.02])
+  diffusion: {}                # DiffusionConfig overrides (default: 1000 linear β in [1e-4, 0.02], ε-prediction; schedule: cosine, prediction: v | sample)
   config:                      # pipeline/somo/config.py TrainConfig
     steps: 3000
     batch_size: 64
@@ -167,6 +167,9 @@ train:                         # SOMO's denoiser (pipeline/somo/): GT path + mor
     lr_step_size: 1000         # ... every 1000 steps (0: every lr_epochs GT epochs, the paper's
     lr_epochs: 20              #   rule — every 60 steps on the default data's ~80 GT grasps)
     grad_clip: 1.0
+    lr_schedule: step          # step (the StepLR above) | cosine (lr → 0 over the steps after the warm-up)
+    warmup_steps: 0            # linear warm-up steps (either schedule)
+    min_snr_gamma: 0.0         # min-SNR-γ loss weights (Hang et al. 2023: 5); 0 = the paper's unweighted Eq. 6
     checkpoint_every: 250      # steps between resume states
 
 sample:                        # grasps from the model (pipeline/somo/sampler.py)

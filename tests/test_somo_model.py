@@ -2,7 +2,9 @@
 
 Known answers: AdaLN-Zero blocks are the identity at initialisation; padding, link permutation
 and an unconditional example's object tokens change nothing they must not; DDIM with the true
-noise recovers x0; the DDIM σ at η = 1 is the DDPM posterior variance; guidance at s = 0 / 1 is
+noise recovers x0 — and so does DDIM fed the exact target of a v- or x0-predicting model, on the
+linear and the cosine schedule; min-SNR-γ weights put min(SNR, γ) on the x0 error for every
+target; the DDIM σ at η = 1 is the DDPM posterior variance; guidance at s = 0 / 1 is
 the unconditional / conditional pass; the parameter count matches a formula written out here.
 Models whose zero-initialised layers matter are randomised first so the checks are not vacuous.
 """
@@ -20,7 +22,7 @@ from torch import nn
 from pipeline.core.errors import InputError
 from pipeline.somo.config import PRESETS, DenoiserConfig, DiffusionConfig, preset
 from pipeline.somo.denoiser import SomoDenoiser, count_parameters
-from pipeline.somo.guidance import guided_noise, sample_ddim
+from pipeline.somo.guidance import draw_noise, guided_noise, sample_ddim
 from pipeline.somo.schedule import DDPMSchedule
 
 PAPER_PARAMETERS = 23.80e6          # SOMO Table 3 / §4.3
@@ -90,7 +92,7 @@ def test_config_round_trip_presets_and_validation():
                 lambda: DenoiserConfig.from_dict({"depth": 3}),
                 lambda: DenoiserConfig(ffn_activation="relu"),
                 lambda: DiffusionConfig(beta_start=0.1, beta_end=0.01),
-                lambda: DiffusionConfig(schedule="cosine")):
+                lambda: DiffusionConfig(schedule="sigmoid")):
         with pytest.raises(InputError):
             bad()
 
@@ -329,6 +331,82 @@ def test_bad_schedule_arguments_raise():
             bad()
 
 
+PREDICTION_CASES = [DiffusionConfig(prediction=p, schedule=k) for p in ("epsilon", "v", "sample")
+                    for k in ("linear", "cosine")]
+
+
+def test_cosine_schedule_is_nichol_dhariwal_eq_17():
+    s = DDPMSchedule(DiffusionConfig(schedule="cosine"))
+
+    def f(u: float) -> float:
+        return math.cos((u / 1000 + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    ab = s.alphas_cumprod.numpy()
+    assert s.betas.dtype == torch.float64 and s.betas.max().item() == pytest.approx(0.999)
+    for t in (0, 1, 250, 500, 900, 990):           # no β capped before the last steps
+        assert ab[t] == pytest.approx(f(t + 1) / f(0), rel=1e-12)
+    assert ab[0] == pytest.approx(0.99996, abs=1e-5) and bool(np.all(np.diff(ab) < 0))
+    assert s.betas[-1].item() == pytest.approx(0.999)                # f(T) = 0: capped
+
+
+@pytest.mark.parametrize("cfg", PREDICTION_CASES, ids=lambda c: f"{c.prediction}-{c.schedule}")
+def test_each_prediction_target_gives_back_the_noise_and_the_oracle_recovers_x0(cfg):
+    """ε̂ of the exact target is ε; DDIM (η = 0) fed the exact target of each step ends at x0."""
+    s = DDPMSchedule(cfg)
+    g = torch.Generator().manual_seed(21)
+    x0 = torch.randn(3, 5, 6, generator=g, dtype=torch.float64)
+    eps = torch.randn(3, 5, 6, generator=g, dtype=torch.float64)
+    for t in (0, 10, 500, 999):
+        tt = torch.full((3,), t)
+        x_t = s.q_sample(x0, tt, eps)
+        out = s.training_target(x0, eps, tt)
+        torch.testing.assert_close(s.epsilon(out, x_t, t), eps, atol=1e-8, rtol=0)
+    ts = s.ddim_timesteps(10).tolist()
+    x = s.q_sample(x0, torch.full((3,), ts[0]), eps)
+    for i, t in enumerate(ts):
+        ab = s.alphas_cumprod[t].item()
+        eps_t = (x - math.sqrt(ab) * x0) / math.sqrt(1 - ab)       # the noise x holds now
+        out = s.training_target(x0, eps_t, torch.full((3,), t))
+        x = s.ddim_step(x, s.epsilon(out, x, t), t, ts[i + 1] if i + 1 < len(ts) else -1, 0.0)
+    torch.testing.assert_close(x, x0, atol=1e-8, rtol=0)
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "v", "sample"])
+def test_min_snr_weights_put_min_snr_gamma_on_the_x0_error(prediction):
+    """w(t) · ‖out − target‖² = min(SNR_t, γ) · ‖x̂0 − x0‖² whatever the denoiser predicts, and
+    guidance mixing outputs before the conversion equals mixing the ε̂ (Eq. 8)."""
+    s = DDPMSchedule(DiffusionConfig(prediction=prediction))
+    g = torch.Generator().manual_seed(22)
+    t = torch.tensor([0, 30, 300, 999])
+    x0, eps, out, out2 = (torch.randn(4, 5, 6, generator=g, dtype=torch.float64)
+                          for _ in range(4))
+    x_t = s.q_sample(x0, t, eps)
+    err = ((out - s.training_target(x0, eps, t)) ** 2).sum((1, 2))
+    x0_hat = torch.stack([s.predict_x0(x_t[i:i + 1], s.epsilon(out[i:i + 1], x_t[i:i + 1],
+                                                               int(t[i])), t[i:i + 1])[0]
+                          for i in range(4)])
+    snr = s.snr(t)
+    for gamma in (1.0, 5.0):
+        torch.testing.assert_close(s.loss_weight(t, gamma) * err,
+                                   torch.clamp(snr, max=gamma) * ((x0_hat - x0) ** 2).sum((1, 2)),
+                                   rtol=1e-9, atol=1e-12)
+    for i in range(4):
+        k, sc = int(t[i]), 1.25
+        mixed = s.epsilon((1 - sc) * out[i] + sc * out2[i], x_t[i], k)
+        torch.testing.assert_close(mixed, (1 - sc) * s.epsilon(out[i], x_t[i], k)
+                                   + sc * s.epsilon(out2[i], x_t[i], k), rtol=1e-9, atol=1e-9)
+    if prediction == "epsilon":                     # γ above every SNR: the paper's Eq. 6
+        assert torch.equal(s.loss_weight(t, math.inf), torch.ones(4, dtype=torch.float64))
+
+
+def test_bad_diffusion_configs_raise():
+    for kw in ({"schedule": "sigmoid"}, {"prediction": "score"}, {"cosine_s": -0.1},
+               {"cosine_s": 1.0}):
+        with pytest.raises(InputError):
+            DiffusionConfig(**kw)
+    assert DiffusionConfig.from_dict({"schedule": "linear"}) == DiffusionConfig()   # old files
+
+
 # ---------------------------------------------------------------- guidance and sampling
 
 def test_guidance_is_equation_8_in_one_batched_forward(model):
@@ -367,6 +445,27 @@ def test_sample_ddim_shapes_padding_and_determinism(model):
     for kw in ({"steps": 0}, {"scale": math.nan}, {"eta": 2.0}):
         with pytest.raises(InputError):
             sample_ddim(model, DDPMSchedule(), latent, mask, obj, **kw)
+
+
+@pytest.mark.parametrize("prediction", ["v", "sample"])
+def test_sample_ddim_turns_each_guided_output_into_noise(model, prediction):
+    """The sampler of a v- or x0-model is the DDIM loop on ε̂ = schedule.epsilon(guided output)."""
+    _, latent, mask, _, obj = inputs([4, 6], seed=12)
+    s = DDPMSchedule(DiffusionConfig(prediction=prediction, schedule="cosine"))
+    noise = draw_noise(s, (2, 6, 6), 4, 0.0, torch.Generator().manual_seed(13))
+    got = sample_ddim(model, s, latent, mask, obj, steps=4, eta=0.0, noise=noise)
+    valid = mask[..., None].float()
+    x = noise.x_T * valid
+    ts = s.ddim_timesteps(4).tolist()
+    with torch.no_grad():
+        for i, t in enumerate(ts):
+            out = guided_noise(model, x, latent, mask, torch.full((2,), t), obj, 1.25)
+            x = s.ddim_step(x, s.epsilon(out, x, t), t, ts[i + 1] if i + 1 < len(ts) else -1,
+                            0.0) * valid
+    torch.testing.assert_close(got, x, atol=1e-4, rtol=1e-4)
+    eps_model = sample_ddim(model, DDPMSchedule(DiffusionConfig(schedule="cosine")), latent,
+                            mask, obj, steps=4, eta=0.0, noise=noise)
+    assert (eps_model - got).abs().max() > 1e-3          # the conversion is not a no-op
 
 
 def test_sampler_forward_is_the_general_forward(model):

@@ -215,6 +215,48 @@ def test_sigkill_mid_training_resumes_to_the_same_weights(project):
     set_params(project)
 
 
+def test_v_prediction_min_snr_and_a_cosine_warmup_train_and_resume_exactly(project, tmp_path):
+    """The levers beyond the paper's recipe: the lr of every step is the warm-up + cosine
+    factor, the loss is finite and falls, and a run stopped after a checkpoint resumes to the
+    weights of the uninterrupted one (LambdaLR's state, the generator, the optimiser)."""
+    from pipeline.somo.config import DiffusionConfig, TrainConfig, preset
+    from pipeline.somo.train import lr_factor, train
+
+    data = _data(project)
+    tp = somo_params()["train"]
+    model_cfg = preset(tp["preset"], **tp["overrides"])
+    diffusion = DiffusionConfig(prediction="v", schedule="cosine")
+    cfg = TrainConfig(steps=40, batch_size=8, lr=1e-3, lr_schedule="cosine", warmup_steps=5,
+                      min_snr_gamma=5.0, checkpoint_every=20)
+    cpu = torch.device("cpu")
+    full = train(data, model_cfg, diffusion, cfg, checkpoint=tmp_path / "a.safetensors",
+                 run_key="k", device=cpu)
+    factor = lr_factor(cfg, step_size=1)
+    np.testing.assert_allclose(full.history[:, 4], [1e-3 * factor(k) for k in range(40)],
+                               rtol=1e-12)
+    assert factor(0) == pytest.approx(0.2) and factor(4) == 1.0 and factor(5) == 1.0
+    assert factor(39) == pytest.approx(0.5 * (1 + math.cos(math.pi * 34 / 35)))
+    loss = full.history[:, 1]
+    assert np.isfinite(loss).all() and loss[-10:].mean() < loss[:10].mean()
+
+    class Stop(Exception):
+        pass
+
+    def stop(step: int, _losses: dict) -> None:
+        if step == 25:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(data, model_cfg, diffusion, cfg, checkpoint=tmp_path / "b.safetensors",
+              run_key="k", device=cpu, on_step=stop)
+    resumed = train(data, model_cfg, diffusion, cfg, checkpoint=tmp_path / "b.safetensors",
+                    run_key="k", device=cpu)
+    assert resumed.resumed_from == 20
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    np.testing.assert_array_equal(full.history, resumed.history)
+
+
 # --------------------------------------------------------------------------- sampler
 
 

@@ -119,8 +119,9 @@ def preset(name: str, **overrides) -> DenoiserConfig:
     return replace(PRESETS[name], **overrides)
 
 
-SCHEDULES = ("linear",)
-PREDICTIONS = ("epsilon",)
+SCHEDULES = ("linear", "cosine")
+PREDICTIONS = ("epsilon", "v", "sample")
+LR_SCHEDULES = ("step", "cosine")
 
 
 @dataclass(frozen=True)
@@ -128,9 +129,12 @@ class DiffusionConfig:
     """The DDPM forward process (SOMO Eq. 5, §4.1).
 
     train_steps: T diffusion steps, indexed 0 … T−1 (step m of the paper is index m − 1);
-    beta_start / beta_end: β at the first / last step; schedule: how β goes between them
-    (``"linear"``: evenly spaced); prediction: what the denoiser predicts (``"epsilon"``: the
-    added noise).
+    beta_start / beta_end: β at the first / last step of the ``"linear"`` schedule (evenly
+    spaced, the paper's); ``"cosine"``: ᾱ from Nichol & Dhariwal's cosine with offset
+    ``cosine_s`` (β capped at 0.999; beta_start / beta_end unused); prediction: what the
+    denoiser predicts — ``"epsilon"`` the added noise ε (the paper's), ``"v"`` the velocity
+    v = √ᾱ ε − √(1 − ᾱ) x₀ (Salimans & Ho 2022), ``"sample"`` x₀ itself
+    (:mod:`pipeline.somo.schedule` turns each into ε̂ for the sampler).
     """
 
     train_steps: int = 1000
@@ -138,9 +142,14 @@ class DiffusionConfig:
     beta_end: float = 0.02
     schedule: str = "linear"
     prediction: str = "epsilon"
+    cosine_s: float = 0.008
 
     def __post_init__(self) -> None:
         _positive_int("DiffusionConfig", "train_steps", self.train_steps)
+        if isinstance(self.cosine_s, bool) or not isinstance(self.cosine_s, (int, float)) \
+                or not 0.0 <= self.cosine_s < 1.0:
+            raise InputError(f"DiffusionConfig.cosine_s must lie in [0, 1), got "
+                             f"{self.cosine_s!r}", fix="use 0.008 (Nichol & Dhariwal)")
         for name in ("beta_start", "beta_end"):
             b = getattr(self, name)
             if isinstance(b, bool) or not isinstance(b, (int, float)) or not 0.0 < b < 1.0:
@@ -179,7 +188,10 @@ class TrainConfig:
     ``lr_epochs · ceil(N_GT / GT per batch)`` (on the paper's extended data, ~358k grasps at 64
     per batch, that is ~112k steps: no decay within its 100k; on the default data's ~80 GT
     grasps it would be every 60 steps, so the default sets a step size); grad_clip:
-    gradient-norm clip;
+    gradient-norm clip; lr_schedule: ``"step"`` (that StepLR) or ``"cosine"`` (from ``lr``
+    to 0 over the steps after the warm-up); warmup_steps: steps of linear warm-up from
+    lr / warmup_steps to lr (0: none; either schedule); min_snr_gamma: γ of min-SNR-γ loss
+    weights (Hang et al. 2023; 0: unweighted, the paper's Eq. 6);
     checkpoint_every: steps between resume states; seed: every random draw of the run.
     """
 
@@ -193,12 +205,27 @@ class TrainConfig:
     lr_epochs: int = 20
     lr_step_size: int = 0
     grad_clip: float = 1.0
+    lr_schedule: str = "step"
+    warmup_steps: int = 0
+    min_snr_gamma: float = 0.0
     checkpoint_every: int = 250
     seed: int = 0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "lr_epochs", "checkpoint_every"):
             _positive_int("TrainConfig", name, getattr(self, name))
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InputError(f"TrainConfig.lr_schedule {self.lr_schedule!r} is not supported",
+                             fix=f"use one of {', '.join(LR_SCHEDULES)}")
+        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) \
+                or not 0 <= self.warmup_steps < self.steps:
+            raise InputError(f"TrainConfig.warmup_steps must be an integer in [0, steps), got "
+                             f"{self.warmup_steps!r}", fix="use e.g. 500, or 0 for none")
+        g = self.min_snr_gamma
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not g >= 0 \
+                or not math.isfinite(g):
+            raise InputError(f"TrainConfig.min_snr_gamma must be a finite number >= 0, got "
+                             f"{g!r}", fix="use 5 (Hang et al.), or 0 for unweighted")
         if not isinstance(self.lr_step_size, int) or self.lr_step_size < 0:
             raise InputError(f"TrainConfig.lr_step_size must be an integer >= 0, got "
                              f"{self.lr_step_size!r}", fix="0 = from lr_epochs, else steps")

@@ -234,10 +234,10 @@ def _denoise(model: SomoDenoiser, schedule: DDPMSchedule, link_latent: torch.Ten
     valid = link_mask[..., None].to(link_latent.dtype) if links.padded else None
     x = noise.x_T if valid is None else noise.x_T * valid
     for (t, t_prev), zi, step in zip(moves, noise.z, steps):
-        eps = model.predict(x, links, step, context)
+        out = model.predict(x, links, step, context)
         if context is not None:
-            eps = combine(eps[:B], eps[B:], scale)
-        x = schedule.ddim_step(x, eps, t, t_prev, eta, noise=zi)
+            out = combine(out[:B], out[B:], scale)
+        x = schedule.ddim_step(x, schedule.epsilon(out, x, t), t, t_prev, eta, noise=zi)
         if valid is not None:
             x = x * valid
     return x

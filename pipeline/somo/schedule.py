@@ -1,8 +1,21 @@
 """The DDPM noise schedule (SOMO Eq. 5) and the DDIM update used for sampling (§4.1).
 
-Steps are indexed t = 0 … T−1; β_t is linear in [beta_start, beta_end], α_t = 1 − β_t,
+Steps are indexed t = 0 … T−1; β_t is linear in [beta_start, beta_end] (the paper's) or, with
+``schedule: cosine``, ᾱ_t = f(t + 1) / f(0) with f(u) = cos²((u/T + s)/(1 + s) · π/2) and
+β_t = min(1 − ᾱ_t/ᾱ_{t−1}, 0.999) (Nichol & Dhariwal 2021, Eq. 17); α_t = 1 − β_t,
 ᾱ_t = ∏_{j ≤ t} α_j; t = −1 stands for the clean data (ᾱ_{−1} = 1). Coefficients are held in
 float64 and cast to the data's dtype / device when applied.
+
+What the denoiser predicts (``prediction``), its training target and the ε̂ the sampler uses:
+
+    epsilon   target ε                              ε̂ = out
+    v         target v = √ᾱ_t ε − √(1 − ᾱ_t) x₀      ε̂ = √ᾱ_t out + √(1 − ᾱ_t) x_t
+    sample    target x₀                             ε̂ = (x_t − √ᾱ_t out) / √(1 − ᾱ_t)
+
+Each ε̂ is affine in ``out`` with coefficients of t alone, so classifier-free guidance mixes the
+outputs before the conversion with the same result as mixing the ε̂ (Eq. 8). Min-SNR-γ loss
+weights (Hang et al. 2023) with SNR_t = ᾱ_t / (1 − ᾱ_t): min(SNR, γ) / SNR (epsilon),
+min(SNR, γ) / (SNR + 1) (v), min(SNR, γ) (sample) — the same weight on the x₀ error for all three.
 
 DDIM (Song et al. 2021, Eq. 12), from x_t and the predicted noise ε̂:
 
@@ -42,8 +55,11 @@ class DDPMSchedule:
     def __init__(self, cfg: DiffusionConfig | None = None) -> None:
         cfg = DiffusionConfig() if cfg is None else cfg
         self.cfg = cfg
-        self.betas = torch.linspace(cfg.beta_start, cfg.beta_end, cfg.train_steps,
-                                    dtype=torch.float64)
+        if cfg.schedule == "cosine":
+            self.betas = cosine_betas(cfg.train_steps, cfg.cosine_s)
+        else:
+            self.betas = torch.linspace(cfg.beta_start, cfg.beta_end, cfg.train_steps,
+                                        dtype=torch.float64)
         self.alphas = 1.0 - self.betas
         self.alphas_cumprod = torch.cumprod(self.alphas, dim=0)
 
@@ -73,6 +89,43 @@ class DDPMSchedule:
                              fix="draw the noise with torch.randn_like(x0)")
         ab = self.alphas_cumprod
         return _coefficient(ab.sqrt(), t, x0) * x0 + _coefficient((1 - ab).sqrt(), t, x0) * noise
+
+    def snr(self, t: torch.Tensor) -> torch.Tensor:
+        """(B,) float64 SNR_t = ᾱ_t / (1 − ᾱ_t) of (B,) long steps."""
+        ab = self.alphas_cumprod.to(t.device)[t]
+        return ab / (1 - ab)
+
+    def training_target(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor
+                        ) -> torch.Tensor:
+        """What the denoiser learns to output for x_t = q_sample(x0, t, noise) (module
+        docstring): ε, v or x₀. x0, noise: (B, …); t: (B,) long → (B, …), dtype of x0."""
+        self._check_t(t, x0.shape[0])
+        p = self.cfg.prediction
+        if p == "epsilon":
+            return noise
+        if p == "sample":
+            return x0
+        ab = self.alphas_cumprod
+        return _coefficient(ab.sqrt(), t, x0) * noise - _coefficient((1 - ab).sqrt(), t, x0) * x0
+
+    def loss_weight(self, t: torch.Tensor, gamma: float) -> torch.Tensor:
+        """(B,) float64 min-SNR-γ weights of (B,) long steps for this schedule's prediction
+        (module docstring); γ = inf gives 1 for ``epsilon``."""
+        snr = self.snr(t)
+        w = torch.clamp(snr, max=gamma)
+        p = self.cfg.prediction
+        return w / snr if p == "epsilon" else w / (snr + 1) if p == "v" else w
+
+    def epsilon(self, output: torch.Tensor, x_t: torch.Tensor, t: int) -> torch.Tensor:
+        """ε̂ of the denoiser's ``output`` (B, …) for x_t (B, …) at one step t in [0, T)
+        (module docstring) → (B, …), dtype of x_t."""
+        p = self.cfg.prediction
+        if p == "epsilon":
+            return output
+        ab = self.alphas_cumprod[t].item()
+        if p == "v":
+            return math.sqrt(ab) * output + math.sqrt(1 - ab) * x_t
+        return (x_t - math.sqrt(ab) * output) / math.sqrt(1 - ab)
 
     def predict_x0(self, x_t: torch.Tensor, eps: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """x̂_0 = (x_t − √(1 − ᾱ_t) ε̂) / √ᾱ_t.
@@ -132,6 +185,14 @@ class DDPMSchedule:
                 x_t.shape, generator=generator, device=x_t.device, dtype=x_t.dtype)
             out = out + sigma * z
         return out
+
+
+def cosine_betas(steps: int, s: float = 0.008, max_beta: float = 0.999) -> torch.Tensor:
+    """(steps,) float64 β of the cosine schedule: β_t = min(1 − f(t+1)/f(t), max_beta),
+    f(u) = cos²((u/T + s)/(1 + s) · π/2), so that ᾱ_t = f(t + 1)/f(0) wherever no β is capped."""
+    u = torch.arange(steps + 1, dtype=torch.float64) / steps
+    f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
+    return torch.clamp(1 - f[1:] / f[:-1], max=max_beta)
 
 
 def check_eta(eta: float) -> None:

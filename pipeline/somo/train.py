@@ -4,8 +4,10 @@ Each step draws ``batch_size`` examples — a ``prior_fraction`` of them from th
 there are prior hands, the rest GT (:func:`pipeline.somo.dataset.draw_batch`; the condition of a
 GT example dropped with probability ``p_uncond``) — a diffusion step ``m`` uniform in
 [0, T), noise ``ε ~ N(0, I)`` at the valid links, and minimises per path the mean over examples
-of ``(1 / L_e) Σ_l ‖ε_l − ε̂_l‖²`` (Eq. 6). Adam, StepLR (γ every ``lr_step_size`` steps, or
-every ``lr_epochs`` GT epochs expressed in steps), gradient clipping. Every random draw comes from one torch generator seeded
+of ``(1 / L_e) Σ_l ‖ε_l − ε̂_l‖²`` (Eq. 6; another prediction target or min-SNR weights with
+``DiffusionConfig.prediction`` / ``TrainConfig.min_snr_gamma``). Adam, StepLR (γ every
+``lr_step_size`` steps, or every ``lr_epochs`` GT epochs expressed in steps) or a cosine decay,
+either after an optional linear warm-up, gradient clipping. Every random draw comes from one torch generator seeded
 by ``seed``: the same seed gives bit-identical weights on CPU, and a run resumed from a checkpoint
 (which stores the generator state, optimiser, scheduler and loss history) ends with the same
 weights as an uninterrupted one.
@@ -60,19 +62,41 @@ def gt_per_batch(data: TrainingSet, cfg: TrainConfig) -> int:
     return max(1, round(cfg.batch_size * (1.0 - cfg.prior_fraction)))
 
 
-def example_losses(model: SomoDenoiser, schedule: DDPMSchedule, batch, generator: torch.Generator
-                   ) -> torch.Tensor:
-    """(B,) per-example loss ``(1 / L_e) Σ_l ‖ε_l − ε̂_l‖²`` at a random step, valid links only."""
+def example_losses(model: SomoDenoiser, schedule: DDPMSchedule, batch, generator: torch.Generator,
+                   min_snr_gamma: float = 0.0) -> torch.Tensor:
+    """(B,) per-example loss ``(1 / L_e) Σ_l ‖y_l − ŷ_l‖²`` at a random step, valid links only:
+    y the schedule's training target (ε for the paper's ``epsilon`` prediction: Eq. 6), times
+    the min-SNR-γ weight of the step when ``min_snr_gamma`` > 0."""
     B = batch.pose.shape[0]
     t = torch.randint(schedule.num_steps, (B,), generator=generator)
     noise = torch.randn(batch.pose.shape, generator=generator) * batch.link_mask[..., None]
     dev = next(model.parameters()).device
     x_t = schedule.q_sample(batch.pose, t, noise)
-    eps = model(x_t.to(dev), batch.link_latent.to(dev), batch.link_mask.to(dev), t.to(dev),
+    out = model(x_t.to(dev), batch.link_latent.to(dev), batch.link_mask.to(dev), t.to(dev),
                 batch.object_tokens.to(dev), batch.cond.to(dev))
+    target = schedule.training_target(batch.pose, noise, t).to(dev)
     m = batch.link_mask.to(dev)
-    err = ((eps - noise.to(dev)) ** 2).sum(-1) * m                       # (B, Lb)
-    return err.sum(-1) / m.sum(-1).clamp_min(1)
+    err = ((out - target) ** 2).sum(-1) * m                              # (B, Lb)
+    per = err.sum(-1) / m.sum(-1).clamp_min(1)
+    if min_snr_gamma > 0:
+        per = per * schedule.loss_weight(t, min_snr_gamma).to(per)
+    return per
+
+
+def lr_factor(cfg: TrainConfig, step_size: int) -> Callable[[int], float]:
+    """The learning rate of step k (0-based) as a multiple of ``cfg.lr``: a linear warm-up over
+    ``cfg.warmup_steps`` ((k + 1) / warmup), then ``"step"``: γ^⌊(k − warmup) / step_size⌋, or
+    ``"cosine"``: ½ (1 + cos(π (k − warmup) / (steps − warmup)))."""
+    w, n = cfg.warmup_steps, cfg.steps
+
+    def factor(k: int) -> float:
+        if k < w:
+            return (k + 1) / w
+        if cfg.lr_schedule == "cosine":
+            return 0.5 * (1 + math.cos(math.pi * (k - w) / (n - w)))
+        return cfg.lr_gamma ** ((k - w) // step_size)
+
+    return factor
 
 
 def train(data: TrainingSet, model_cfg: DenoiserConfig, diffusion_cfg: DiffusionConfig,
@@ -97,8 +121,11 @@ def train(data: TrainingSet, model_cfg: DenoiserConfig, diffusion_cfg: Diffusion
     schedule = DDPMSchedule(diffusion_cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     spe = steps_per_epoch(data, cfg)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step_size or cfg.lr_epochs * spe,
-                                            gamma=cfg.lr_gamma)
+    step_size = cfg.lr_step_size or cfg.lr_epochs * spe
+    if cfg.lr_schedule == "step" and cfg.warmup_steps == 0:       # as before, bit for bit
+        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step_size, gamma=cfg.lr_gamma)
+    else:
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor(cfg, step_size))
     gen = torch.Generator().manual_seed(cfg.seed)
     n_gt = gt_per_batch(data, cfg)
     n_prior = cfg.batch_size - n_gt if data.prior_poses else 0
@@ -117,7 +144,7 @@ def train(data: TrainingSet, model_cfg: DenoiserConfig, diffusion_cfg: Diffusion
     model.train()
     for step in range(start, cfg.steps):
         batch = draw_batch(data, n_gt, n_prior, gen, p_uncond=cfg.p_uncond)
-        per = example_losses(model, schedule, batch, gen)
+        per = example_losses(model, schedule, batch, gen, cfg.min_snr_gamma)
         gt = batch.path.to(per.device) == GT
         pr = batch.path.to(per.device) == PRIOR
         loss_gt = per[gt].mean() if gt.any() else per.new_zeros(())
