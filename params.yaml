@@ -13,6 +13,7 @@ objects:
   store: artifacts/objects.zarr
   manifest: artifacts/objects.parquet
   cache: .cache/decomposition  # convex decompositions by mesh hash (survives reruns)
+  workers: 0                   # processes, one object each at a time (convex decomposition is single-threaded); 0 = every core
   n_points: 65536              # surface samples (+ normals) per object
   density: 500.0               # kg/m³ (D(R,O)'s value); object.yaml may override
   sdf_resolution: 64           # signed-distance grid points along the longest side

@@ -41,10 +41,18 @@ def build(objects_dir: DirOpt = None,
           density: Annotated[Optional[float], typer.Option(
               help="kg/m³ [params: objects.density]")] = None,
           seed: Annotated[Optional[int], typer.Option(help="[params: seed]")] = None,
+          workers: Annotated[Optional[int], typer.Option(
+              help="processes, one object each at a time [params: objects.workers; 0 = every "
+                   "core]")] = None,
           ) -> None:
-    """The objects stage (DVC): every object → surface sample, SDF grid, mass, convex parts."""
+    """The objects stage (DVC): every object → surface sample, SDF grid, mass, convex parts
+    (one object per worker process at a time; the output does not depend on the workers)."""
+    from functools import partial
+
     from tqdm import tqdm
 
+    from pipeline.core.devices import default_workers
+    from pipeline.core.process_pool import ordered_map
     from pipeline.objects.decomposition import METHODS, DecompositionParams
     from pipeline.objects.folder import discover_objects
     from pipeline.objects.record import compute_object_record
@@ -81,15 +89,18 @@ def build(objects_dir: DirOpt = None,
     if not sources:
         raise InputError("no object folder (<dataset>/<name>/ with a mesh) here", path=d,
                          fix="add objects or run `somo-data objects generate`")
-    records = []
-    bar = tqdm(sources, desc="objects", unit="object", leave=False, disable=not stderr_is_tty())
-    for src in bar:
-        bar.set_postfix_str(src.object_id)
-        records.append(compute_object_record(
-            src, n_points=n, seed=s, density=dens,
-            sdf_resolution=param(params, "objects.sdf_resolution", int, root=root),
-            sdf_margin=param(params, "objects.sdf_margin", float, root=root),
-            decomposition=dp, cache_dir=cache))
+    w = option_or_param(workers, params, "objects.workers", int, root=root)
+    if w < 0:
+        raise ParamsError(f"objects.workers {w} is negative", path=root / "params.yaml",
+                          fix="0 = every core, else the number of processes")
+    job = partial(compute_object_record, n_points=n, seed=s, density=dens,
+                  sdf_resolution=param(params, "objects.sdf_resolution", int, root=root),
+                  sdf_margin=param(params, "objects.sdf_margin", float, root=root),
+                  decomposition=dp, cache_dir=cache)
+    with tqdm(total=len(sources), desc="objects", unit="object", leave=False,
+              disable=not stderr_is_tty()) as bar:
+        records = ordered_map(job, sources, w or default_workers(),
+                              on_result=lambda i, r: bar.update(1))
     write_objects(records, store, man, project_root=root)
     echo(f"objects: {len(records)} objects → {store}")
     for r in records:

@@ -152,6 +152,29 @@ def test_store_round_trip_and_cli(tmp_path, monkeypatch):
     import pyarrow.parquet as pq
     rows = pq.read_table(tmp_path / "artifacts" / "objects.parquet").to_pylist()
     assert [r["object_id"] for r in rows] == ids and all(r["watertight"] for r in rows)
+    # one process or two (each object in its own spawned worker): the same store
+    r = run("objects", "build", "--n-points", "2048", "--workers", "2", "--out",
+            "artifacts/objects2.zarr", "--manifest", "artifacts/objects2.parquet")
+    assert r.exit_code == 0, r.output
+    r = run("objects", "build", "--n-points", "2048", "--workers", "1", "--out",
+            "artifacts/objects1.zarr", "--manifest", "artifacts/objects1.parquet")
+    assert r.exit_code == 0, r.output
+    for oid in ids:
+        a, b = (read_stored(tmp_path / "artifacts" / f"objects{k}.zarr", oid) for k in "12")
+        assert a.arrays.keys() == b.arrays.keys()
+        assert all(np.array_equal(np.asarray(a.arrays[k]), np.asarray(b.arrays[k]))
+                   for k in a.arrays)
+    # a mesh that cannot be read fails inside a worker: still one error line naming it
+    broken = tmp_path / "data" / "objects" / "somo" / "broken"
+    broken.mkdir()
+    (broken / "broken.stl").write_bytes(b"solid broken\nthis is not an STL\n")
+    before = sorted(p.name for p in (tmp_path / "artifacts").iterdir())
+    r = run("objects", "build", "--workers", "2")
+    assert r.exit_code == 2, r.output
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "broken" in lines[0], lines
+    assert sorted(p.name for p in (tmp_path / "artifacts").iterdir()) == before
+    shutil.rmtree(broken)
     # bad input: an object folder without a mesh → exit 2, one line, nothing half-written
     (tmp_path / "data" / "objects" / "somo" / "empty").mkdir()
     before = sorted(p.name for p in (tmp_path / "artifacts").iterdir())

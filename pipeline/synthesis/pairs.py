@@ -15,7 +15,6 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
-import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -30,6 +29,7 @@ import pyarrow.compute as pc
 from pipeline.core.devices import torch_threads
 from pipeline.core.errors import InputError
 from pipeline.core.executors import check_executor
+from pipeline.core.process_pool import exit_with_parent
 from pipeline.core.seeding import digest_seed
 from pipeline.grasps.table import pose_matrices, q_matrix
 from pipeline.hands.kinematics import HandKinematics
@@ -169,17 +169,6 @@ def result_from_table(t: pa.Table) -> PairResult:
                       float(meta.get("cpu_seconds", "nan")))
 
 
-def _exit_with_parent(parent: int) -> None:
-    """Worker initialiser: a daemon thread that ends the worker once ``parent`` is gone (a
-    killed driver would otherwise leave its workers running, reparented)."""
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
-
-
 def run_pairs(tasks: list[PairTask], workers: int,
               on_done: Callable[[PairResult], None] | None = None,
               parts: ResumeFolder | None = None, executor: str = "local",
@@ -217,7 +206,7 @@ def run_pairs(tasks: list[PairTask], workers: int,
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
-                                 initializer=_exit_with_parent,
+                                 initializer=exit_with_parent,
                                  initargs=(os.getpid(),)) as pool:
             futures = {pool.submit(run_pair, tasks[i]): i for i in todo}
             for f in as_completed(futures):
