@@ -36,7 +36,10 @@ Run in a project whose stores are built (the default pipeline's ``dvc repro`` up
   parameters), each evaluated on the held-out objects (``somo-data evaluate --main-only
   --n``): mean success % over hands, per-hand success, IK link error; ``scaling.json`` and
   ``scaling.png`` in ``--out``. Run it after ``dvc repro`` (the stores, embeddings and
-  datasets it reads).
+  datasets it reads). The training recipe is the project's ``train.*`` parameters. Cells
+  already in ``--out``'s ``scaling.json`` are kept, not retrained (the table is written after
+  each cell), so a killed run resumes and a grid can be extended; the report stage shows
+  ``artifacts/scaling/scaling.json`` as its learning-curve plot.
 
 Prints figures; asserts nothing. Timings depend on the machine (2 cores here).
 """
@@ -324,7 +327,11 @@ def scaling(a) -> None:
     out = root / a.out
     out.mkdir(parents=True, exist_ok=True)
     files = [root / f for f in a.gt]
-    rows = []
+    table = out / "scaling.json"
+    # rows of an earlier run in --out are kept (a cell already measured is not retrained), so
+    # the grid can be extended — e.g. --fractions 1 --steps-list 30000 after the 3k/10k grid
+    rows = json.loads(table.read_text()) if table.is_file() else []
+    done = {(r["fraction"], r["steps"]) for r in rows}
 
     def cli(*args: str) -> str:
         r = subprocess.run([sys.executable, "-c", "from stages.cli import app; app()", *args],
@@ -336,7 +343,12 @@ def scaling(a) -> None:
     for f in [float(x) for x in a.fractions.split(",")]:
         sub = out / f"gt_{f:g}.parquet"
         n_gt = _gt_subset(files, f, sub)
+        print(f"fraction {f:g}: {n_gt} stable grasps (each pair's share, at least one)",
+              flush=True)
         for steps in [int(x) for x in a.steps_list.split(",")]:
+            if (f, steps) in done:
+                print(f"kept from {table.name}: fraction {f:g}, {steps} steps", flush=True)
+                continue
             run = out / f"gt{f:g}_steps{steps}"
             t0 = time.perf_counter()
             cli("train", "--steps", str(steps), "--grasps", str(sub), "--out-dir", str(run))
@@ -352,7 +364,8 @@ def scaling(a) -> None:
                          "n_per_hand": next(iter(m.values()))["n"],
                          "train_seconds": round(t_train, 1)})
             print(json.dumps(rows[-1]), flush=True)
-    (out / "scaling.json").write_text(json.dumps(rows, indent=2) + "\n")
+            rows.sort(key=lambda r: (r["fraction"], r["steps"]))
+            table.write_text(json.dumps(rows, indent=2) + "\n")   # after each cell: resumable
     print(f"\n{'GT':>6} {'steps':>6} {'Suc. %':>7} {'IK mm':>7} {'train s':>8}  per hand")
     for r in rows:
         print(f"{r['gt_grasps']:>6} {r['steps']:>6} {r['success_rate']:>7.1f} "
