@@ -371,24 +371,8 @@ def scaling(a) -> None:
         print(f"{r['gt_grasps']:>6} {r['steps']:>6} {r['success_rate']:>7.1f} "
               f"{r['ik_error_mm']:>7.1f} {r['train_seconds']:>8.0f}  "
               + ", ".join(f"{h} {v:.1f}" for h, v in r["per_hand"].items()))
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(5.2, 3.4))
-    for f in sorted({r["fraction"] for r in rows}):
-        rr = [r for r in rows if r["fraction"] == f]
-        # 1σ of a mean over hands: binomial on every grasp of the cell (n per hand × hands)
-        sd = [100 * np.sqrt(max(r["success_rate"] / 100 * (1 - r["success_rate"] / 100), 1e-4)
-                            / (r["n_per_hand"] * len(r["per_hand"]))) for r in rr]
-        ax.errorbar([r["steps"] for r in rr], [r["success_rate"] for r in rr], yerr=sd,
-                    marker="o", capsize=3, label=f"{rr[0]['gt_grasps']} stable grasps")
-    ax.set_ylim(bottom=0)
-    ax.set_xscale("log")
-    ax.set_xlabel("training steps")
-    ax.set_ylabel("success % (held-out objects, ±1σ)")
-    ax.legend(frameon=False, fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "scaling.png", dpi=120)
+    from pipeline.report.figures import scaling_curve
+    (out / "scaling.png").write_bytes(scaling_curve(rows))   # the report's plot
     print(f"→ {out / 'scaling.json'}, {out / 'scaling.png'}")
 
 

@@ -19,12 +19,13 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def _success_png(fig, ax, title: str, *, xlabel: str | None = None, legend_size: int = 8) -> bytes:
-    """The report's success-% axes finished alike (0-100 %, legend, title, open frame) → PNG."""
+def _success_png(fig, ax, title: str, *, xlabel: str | None = None, legend_size: int = 8,
+                 ylabel: str = "success %", ymax: float = 100) -> bytes:
+    """The report's success-% axes finished alike (0-ymax %, legend, title, open frame) → PNG."""
     if xlabel is not None:
         ax.set_xlabel(xlabel)
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, ymax)
     ax.legend(frameon=False, fontsize=legend_size)
     ax.set_title(title, fontsize=10)
     ax.spines[["top", "right"]].set_visible(False)
@@ -126,15 +127,23 @@ def card_histograms(card: dict) -> bytes:
 
 def scaling_curve(rows: list[dict]) -> bytes:
     """The learning curve (``bench/somo.py scaling``): mean success % against training steps
-    (log x), one line per GT dataset size."""
+    (log x), one line per dataset size, ±1σ (binomial over each cell's n_per_hand × hands
+    grasps)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.2, 3.2))
+    top = 0.0
     for f in sorted({r["fraction"] for r in rows}):
         rr = sorted((r for r in rows if r["fraction"] == f), key=lambda r: r["steps"])
-        ax.plot([r["steps"] for r in rr], [r["success_rate"] for r in rr], marker="o",
-                label=f"{rr[0]['gt_grasps']} GT grasps")
+        p = np.array([r["success_rate"] for r in rr]) / 100
+        n = np.array([r["n_per_hand"] * len(r["per_hand"]) for r in rr])
+        sd = 100 * np.sqrt(np.maximum(p * (1 - p), 1e-4) / n)
+        ax.errorbar([r["steps"] for r in rr], 100 * p, yerr=sd, marker="o", capsize=3,
+                    label=f"{rr[0]['gt_grasps']} stable grasps")
+        top = max(top, float((100 * p + sd).max()))
     ax.set_xscale("log")
-    return _success_png(fig, ax, "Learning curve (bench/somo.py scaling)", xlabel="training steps")
+    return _success_png(fig, ax, "Learning curve (bench/somo.py scaling)", xlabel="training steps",
+                        ylabel="success % (held-out objects, ±1σ)",
+                        ymax=min(100.0, max(10.0, 1.3 * top)))
 
 
 def loss_curves(curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
